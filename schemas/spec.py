@@ -147,6 +147,19 @@ class SolverOptions(_Model):
     max_iterations: int = Field(default=3000, ge=1, le=1_000_000)
     time_limit_s: float = Field(default=600.0, gt=0, le=86_400)
     friction: float = Field(default=1.0, gt=0, le=10, description="friction coefficient mu")
+    feasibility_tolerance: float = Field(
+        default=1e-4,
+        gt=0,
+        le=1,
+        description="largest constraint violation accepted: metres, radians of PCA "
+        "coefficients, and body weight (x 1 m for torques)",
+    )
+    optimality_tolerance: float = Field(
+        default=1e-4,
+        gt=0,
+        le=1,
+        description="projected gradient of the scaled Lagrangian accepted as stationary",
+    )
     two_stages: bool = Field(default=True, description="first without torque and force constraints")
     fixed_mean: bool = Field(
         default=False, description="keep Qm at the basis mean instead of solving it"

@@ -2,7 +2,14 @@
 
 from solver.bvh import BVHError, BVHLimits, format_bvh, parse_bvh, read_bvh, write_bvh
 from solver.motion import Motion
-from solver.optimizer import MinimizeResult, OptimizerOptions, Progress, Status, minimize
+from solver.optimizer import (
+    MinimizeResult,
+    OptimizerOptions,
+    Progress,
+    Status,
+    WarmStart,
+    minimize,
+)
 from solver.skeleton import EndSite, Skeleton
 
 __all__ = [
@@ -15,6 +22,7 @@ __all__ = [
     "Progress",
     "Skeleton",
     "Status",
+    "WarmStart",
     "format_bvh",
     "minimize",
     "parse_bvh",

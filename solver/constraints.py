@@ -3,8 +3,9 @@
 User constraints: start and end poses, projected into the space (``A(0)`` and ``A(T)``
 equal the projections of the poses, the root at their positions), contacts (met
 exactly by IK; what IK cannot reach is an inequality), the peak height of the centre of
-mass in flight. Physics: in flight the root's residual wrench vanishes (linear and
-angular momentum change by gravity alone); in stance (second stage only) the ground
+mass in flight. Kinematics: each flight's parabola starts and ends at the stance centre
+of mass. Physics: in flight the root's residual torque about the centre of mass vanishes
+(angular momentum is conserved); in stance (second stage only) the ground
 force of each foot after the Ko-Badler split pushes, stays in the friction cone, and
 has its centre of pressure inside the foot. Forces are scaled by body weight, torques by
 body weight x 1 m, lengths are metres.
@@ -59,25 +60,28 @@ def pose_constraints(problem: Problem, x: Tensor, motion: Trajectory) -> tuple[T
     return torch.cat(parts, dim=-1), names
 
 
+def continuity_constraints(motion: Trajectory) -> tuple[Tensor, list[str]]:
+    """Each flight's parabola meets the stance centre of mass at lift-off and touchdown."""
+    gap = motion.flight_gap.flatten(1)
+    return gap, ["flight_continuity"] * gap.shape[1]
+
+
 def flight_constraints(
     problem: Problem, dynamics: InverseDynamicsResult
 ) -> tuple[Tensor, list[str]]:
-    """Residual force and torque about the COM at flight samples, scaled."""
+    """Residual torque about the COM at flight samples, scaled (angular momentum is
+    conserved; the linear momentum is ballistic by construction, :mod:`solver.problem`)."""
     flight = problem.flight
     if not bool(flight.any()):
         return dynamics.root_force[:, :0, 0], []
     k = dynamics.kinematics
     com = momentum(problem.body, k).com
     weight = problem.body.total_mass * G
-    force = dynamics.root_force[:, flight] / weight
     torque = dynamics.root_torque - torch.linalg.cross(
         com - k.origin[..., 0, :], dynamics.root_force, dim=-1
     )
     torque = torque[:, flight] / weight
-    count = int(flight.sum())
-    return torch.cat((force.flatten(1), torque.flatten(1)), -1), ["flight_force"] * 3 * count + [
-        "flight_torque"
-    ] * 3 * count
+    return torque.flatten(1), ["flight_torque"] * 3 * int(flight.sum())
 
 
 def height_constraint(
@@ -162,7 +166,11 @@ def constraints(
 ) -> Constraints:
     """All constraints of a stage: 1 without, 2 with the aggregate-force constraints
     (flight momentum, ground forces), as the paper's Section 4.3 found best."""
-    eq_parts = [pose_constraints(problem, x, motion), height_constraint(problem, dynamics)]
+    eq_parts = [
+        pose_constraints(problem, x, motion),
+        continuity_constraints(motion),
+        height_constraint(problem, dynamics),
+    ]
     ineq_parts = [reach_constraints(motion)]
     if stage == 2:
         eq_parts.append(flight_constraints(problem, dynamics))

@@ -428,6 +428,14 @@ class Momentum:
     angular_rate: Tensor
 
 
+def center_of_mass(body: Body, q: Tensor) -> Tensor:
+    """Whole-body centre of mass ``(..., 3)`` of poses ``q (..., C)``."""
+    zero = torch.zeros_like(q)
+    k = body_kinematics(body, q, zero, zero)
+    mass = torch.tensor(body.mass[list(k.joints)], dtype=q.dtype, device=q.device)
+    return (mass[:, None] * k.com).sum(-2) / mass.sum()
+
+
 def momentum(body: Body, kinematics: Kinematics) -> Momentum:
     """Centre of mass, linear momentum and angular momentum about the centre of mass,
     with their time derivatives, from the segments' motion."""

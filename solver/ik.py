@@ -61,12 +61,16 @@ class LegChain:
     @property
     def reach(self) -> float:
         """Longest hip-ankle distance, metres (knee straight along the hinge geometry)."""
+        return self.distance_at(0.0)
+
+    def distance_at(self, flexion: float) -> float:
+        """Hip-ankle distance, metres, with the knee ``flexion`` radians from straight."""
         t1, t2 = np.array(self.thigh), np.array(self.shank)
         k = np.array(self.knee_axis)
         a = t1 @ t2 - (k @ t1) * (k @ t2)
         b = t1 @ np.cross(k, t2)
         c = (k @ t1) * (k @ t2)
-        return float(np.sqrt(t1 @ t1 + t2 @ t2 + 2 * (np.hypot(a, b) + c)))
+        return float(np.sqrt(t1 @ t1 + t2 @ t2 + 2 * (np.hypot(a, b) * np.cos(flexion) + c)))
 
 
 def leg_chain(
@@ -157,14 +161,40 @@ def _unit(v: Tensor) -> Tensor:
     return torch.div(v, v.norm(dim=-1, keepdim=True).clamp_min(_EPS))
 
 
-def knee_angle(chain: LegChain, distance: Tensor) -> tuple[Tensor, Tensor]:
+@dataclass(frozen=True)
+class ReachLimit:
+    """How far a leg may stretch: the knee keeps ``min_flexion`` radians from straight,
+    and within ``softness`` metres of that the distance saturates smoothly (a smooth
+    minimum), so the knee angle's derivative stays bounded near a straight leg (``acos``
+    has an infinite slope there, which stalls gradient-based solvers). The reach
+    violation counts from ``4 softness`` short of the limit, where the smoothing moves
+    the ankle by under ``0.02 softness``."""
+
+    min_flexion: float = 0.0
+    softness: float = 0.0
+
+
+def knee_angle(
+    chain: LegChain, distance: Tensor, limit: ReachLimit | None = None
+) -> tuple[Tensor, Tensor]:
     """Knee flexion that puts the ankle ``distance (...)`` metres from the hip, and the
-    reach violation ``max(distance - reach, 0)``, both ``(...)``.
+    reach violation, both ``(...)``: ``max(distance - reach, 0)`` by default, or as
+    :class:`ReachLimit` says.
 
     With ``R(theta)`` the hinge rotation, ``|t1 + R t2|^2 = d^2`` reduces to
     ``a cos(theta) + b sin(theta) = e``; the flexed branch is
     ``theta = atan2(b, a) + acos(e / hypot(a, b))``.
     """
+    if limit is not None and (limit.min_flexion > 0 or limit.softness > 0):
+        longest = chain.distance_at(limit.min_flexion)
+        if limit.softness > 0:
+            s = limit.softness
+            reached = longest - s * torch.nn.functional.softplus((longest - distance) / s)
+            longest -= 4 * s
+        else:
+            reached = torch.minimum(distance, torch.tensor(longest, dtype=distance.dtype))
+        theta, _ = knee_angle(chain, reached)
+        return theta, (distance - longest).clamp_min(0.0)
     dtype = distance.dtype
     t1 = torch.tensor(chain.thigh, dtype=dtype)
     t2 = torch.tensor(chain.shank, dtype=dtype)
@@ -198,17 +228,19 @@ def solve_leg(
     ankle_target: Tensor,
     foot_rotation: Tensor,
     swivel: Tensor,
+    limit: ReachLimit | None = None,
 ) -> LegSolution:
     """Leg angles that put the ankle at ``ankle_target`` with the foot frame at
     ``foot_rotation``.
 
     hip_position, ankle_target: ``(..., 3)`` world metres; parent_rotation: ``(..., 3, 3)``
     world rotation of the hip joint's parent; foot_rotation: ``(..., 3, 3)`` target world
-    rotation of the ankle joint's frame; swivel: ``(...)`` radians about the hip-ankle axis.
+    rotation of the ankle joint's frame; swivel: ``(...)`` radians about the hip-ankle axis;
+    limit: how far the leg may stretch (:func:`knee_angle`).
     """
     dtype = hip_position.dtype
     w = ankle_target - hip_position
-    theta, violation = knee_angle(chain, w.norm(dim=-1))
+    theta, violation = knee_angle(chain, w.norm(dim=-1), limit)
     k = torch.tensor(chain.knee_axis, dtype=dtype).expand_as(w)
     R_knee = _rodrigues(k, theta)
     t1 = torch.tensor(chain.thigh, dtype=dtype)

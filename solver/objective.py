@@ -1,6 +1,6 @@
 """The objective G(M) of the paper's Section 4.4 (Equations 5-8), batched.
 
-``G = wT GT + wA GA + wP GP`` with, integrated over the samples (rectangle rule),
+``G = wT GT + wA GA + wP GP`` with, integrated over the samples (trapezoid rule),
 
 * ``GT = integral sum_j |tau_j|^2 dt`` (Equation 6), joint torques (not the root's
   residual) in units of body weight x 1 m, so that the weights mean the same for any
@@ -42,15 +42,15 @@ def objective_terms(
     problem: Problem, motion: Trajectory, dynamics: InverseDynamicsResult
 ) -> ObjectiveTerms:
     """Equations 5-8 for a batch of trajectories."""
-    dt = problem.dt
+    dt = problem.quadrature.to(motion.q.dtype)  # (S,) seconds per sample
     weight_metre = problem.body.total_mass * G
     rows = list(dynamics_layout(problem.body).joints)[1:]
     torque = dynamics.joint_torque[..., rows, :] / weight_metre
-    GT = (torque * torque).sum((-1, -2, -3)) * dt
+    GT = ((torque * torque).sum((-1, -2)) * dt).sum(-1)
     rotation = torch.tensor(problem.skeleton.is_rotation_channel)
     acc = motion.qdd / G
-    GA = ((acc[..., ~rotation] ** 2).sum((-1, -2)) + (acc[..., rotation] ** 2).sum((-1, -2))) * dt
+    GA = (((acc[..., ~rotation] ** 2).sum(-1) + (acc[..., rotation] ** 2).sum(-1)) * dt).sum(-1)
     variances = torch.tensor(problem.basis.eigenvalues[: problem.d], dtype=motion.q.dtype)
-    GP = (motion.coefficients**2 / variances).sum((-1, -2)) * dt
+    GP = ((motion.coefficients**2 / variances).sum(-1) * dt).sum(-1)
     w = problem.spec.weights
     return ObjectiveTerms(GT, GA, GP, w.torque * GT + w.acceleration * GA + w.prior * GP)

@@ -225,7 +225,8 @@ class MinimizeResult:
     and multipliers_ineq: ``(B, m_I)`` the latest Lagrange multiplier estimates for the
     unscaled problem (``grad f + J_E^T l_E + J_I^T l_I`` is stationary); stationarity:
     ``(B,)`` projected gradient of the scaled Lagrangian at the last subproblem's end;
-    penalty: ``(B,)``; evaluations: batched function evaluations; wall_time: seconds;
+    penalty: ``(B,)`` on the scaled problem; objective_scale: ``(B,)`` the factor ``f``
+    was scaled by; evaluations: batched function evaluations; wall_time: seconds;
     history: per problem, one :class:`OuterIterate` per subproblem when requested.
     """
 
@@ -242,11 +243,31 @@ class MinimizeResult:
     evaluations: int
     wall_time: float
     history: tuple[tuple[OuterIterate, ...], ...] | None = None
+    objective_scale: Tensor | None = None
 
     @property
     def converged(self) -> Tensor:
         """``(B,)`` bool: which problems converged."""
         return torch.tensor([s is Status.CONVERGED for s in self.status])
+
+    def warm_start(self) -> WarmStart:
+        """Multipliers and penalty to start a related solve from (:class:`WarmStart`)."""
+        scale = (
+            torch.ones_like(self.penalty) if self.objective_scale is None else self.objective_scale
+        )
+        return WarmStart(self.multipliers_eq, self.multipliers_ineq, self.penalty / scale)
+
+
+@dataclass(frozen=True)
+class WarmStart:
+    """Where a solve of a related problem ended, to start the next one from: multipliers
+    ``(B, m_E)`` and ``(B, m_I)`` of the unscaled problem and the penalty ``(B,)`` in
+    units of the unscaled objective. They may cover only the first constraints of each
+    kind (a later stage that appends constraints): the rest start at zero."""
+
+    multipliers_eq: Tensor
+    multipliers_ineq: Tensor
+    penalty: Tensor
 
 
 @dataclass(frozen=True)
@@ -535,8 +556,21 @@ def _keep_best(state: _State, moved: Tensor, options: OptimizerOptions) -> _Best
     )
 
 
+def _warm_multipliers(
+    given: Tensor, count: int, scale: Tensor, objective_scale: Tensor, name: str
+) -> Tensor:
+    """Unscaled multipliers ``(B, <= count)`` -> scaled ones ``(B, count)``, zero-padded."""
+    B = objective_scale.shape[0]
+    if given.ndim != 2 or given.shape[0] != B or given.shape[1] > count:
+        raise ValueError(f"warm_start.{name} must be (B, <= {count}), got {tuple(given.shape)}")
+    out = objective_scale.new_zeros(B, count)
+    width = given.shape[1]
+    out[:, :width] = given.to(out.dtype) * objective_scale[:, None] / scale[:, :width]
+    return out
+
+
 def _initial_state(
-    problem: _Problem, z0: Tensor, options: OptimizerOptions
+    problem: _Problem, z0: Tensor, options: OptimizerOptions, warm: WarmStart | None = None
 ) -> tuple[_State, _Problem]:
     """Scales, penalty and the first evaluation at ``z0``; rows that are not finite there
     end at once with ``numerical_error``."""
@@ -547,10 +581,21 @@ def _initial_state(
     # Without constraints there is one subproblem, the problem itself: solve it to the end.
     constrained = problem.m_eq + problem.m_ineq > 0
     first_tolerance = options.initial_inner_tolerance if constrained else 0.0
+    if warm is None:
+        lam, mu = z0.new_zeros(B, problem.m_eq), z0.new_zeros(B, problem.m_ineq)
+        rho = _initial_penalty(problem, values, options)
+    else:
+        lam = _warm_multipliers(
+            warm.multipliers_eq, problem.m_eq, eq_scale, f_scale, "multipliers_eq"
+        )
+        mu = _warm_multipliers(
+            warm.multipliers_ineq, problem.m_ineq, ineq_scale, f_scale, "multipliers_ineq"
+        ).clamp_min(0.0)
+        rho = (warm.penalty.to(z0.dtype) * f_scale).clamp(1e-8, options.max_penalty)
     sub = _Subproblem(
-        lam=z0.new_zeros(B, problem.m_eq),
-        mu=z0.new_zeros(B, problem.m_ineq),
-        rho=_initial_penalty(problem, values, options),
+        lam=lam,
+        mu=mu,
+        rho=rho,
         tolerance=torch.full_like(ones, max(first_tolerance, options.tolerance_stationarity)),
     )
     evaluation = _evaluate(problem, z0, sub)
@@ -923,6 +968,7 @@ def _result(
         multipliers_ineq=state.mu_estimate * ineq_unscale,
         stationarity=state.stationarity,
         penalty=state.sub.rho,
+        objective_scale=problem.objective_scale,
         evaluations=state.evaluations,
         wall_time=time.perf_counter() - started,
         history=None if history is None else tuple(tuple(h) for h in history),
@@ -1005,6 +1051,7 @@ def minimize(
     upper: float | Tensor | None = None,
     options: OptimizerOptions | None = None,
     callback: Callable[[Progress], None] | None = None,
+    warm_start: WarmStart | None = None,
 ) -> MinimizeResult:
     """Minimize ``fun`` subject to ``eq(x) = 0``, ``ineq(x) <= 0`` and the bounds, for ``B``
     independent problems at once.
@@ -1016,6 +1063,7 @@ def minimize(
     finite, projected onto the bounds; lower, upper: a float, ``(n,)`` or ``(B, n)``, with
     ``-inf``/``+inf`` for none. Every point passed to the functions satisfies the bounds.
     callback gets a :class:`Progress` per problem after each of its inner iterations.
+    warm_start: multipliers and penalty to begin with (:meth:`MinimizeResult.warm_start`).
     Same input, same output, bit for bit.
     """
     options = OptimizerOptions() if options is None else options
@@ -1048,7 +1096,7 @@ def minimize(
         m_ineq=_constraint_count(ineq, x_start, "ineq"),
     )
     z0 = project(x_start / x_scale, problem.lower, problem.upper)
-    state, problem = _initial_state(problem, z0, options)
+    state, problem = _initial_state(problem, z0, options, warm_start)
     history: list[list[OuterIterate]] | None = (
         [[] for _ in range(B)] if options.record_history else None
     )

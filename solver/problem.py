@@ -6,18 +6,25 @@ job, are the B-spline control points of
 * the PCA coefficients ``A(t)`` (``K x d``), with ``Q(t) = Qm + B A(t)`` (Equation 1),
 * the mean pose ``Qm`` (``n``; held at the basis mean when the spec asks),
 * the root position ``p(t)`` (``K x 3``),
-* the knee swivel of each leg ``P(t)`` (``K x 2``, Section 4.2).
+* the knee swivel of each leg ``P(t)`` (``K x 2``, Section 4.2),
+* per flight phase, the centre of mass at lift-off and the lift-off velocity (``2 x 3``).
 
 At the samples where a foot is on the ground its leg's hip, knee and ankle angles are not
 taken from the PCA space but from analytic IK (:mod:`solver.ik`) to the contact target,
 so contacts hold exactly and the motion may leave the space there (Equations 3-4).
 
-Velocities and accelerations are second-order finite differences on the grid, for every
-channel alike: IK-driven and PCA-driven samples then share one derivative rule, and a
-mismatch at a lift-off or touchdown shows up as acceleration, which the objective
-penalizes. (The paper lets the centre of mass follow the ballistic path in flight; here
-flight is an equality constraint instead: the root's residual wrench vanishes at every
-flight sample, which is the same physics.)
+As in the paper, the root spline ``p(t)`` only counts in stance: in flight the centre of
+mass follows the ballistic parabola of its lift-off state, and the root follows from that
+centre of mass and the angles, so linear momentum changes by gravity alone by
+construction. Continuity constraints tie each parabola to the stance motion at lift-off
+and touchdown (:mod:`solver.constraints`).
+
+The samples divide every phase evenly at about ``sample_fps``, so that lift-off and
+touchdown fall on samples; a sample on a phase boundary is in contact with every foot that
+is down in either phase (the instant of lift-off or touchdown). Velocities and
+accelerations are finite differences on this grid, exact on quadratics, for every channel
+alike: IK-driven and PCA-driven samples then share one derivative rule, and a mismatch at
+a lift-off or touchdown shows up as acceleration, which the objective penalizes.
 """
 
 from __future__ import annotations
@@ -29,12 +36,21 @@ import numpy as np
 import torch
 from torch import Tensor
 
-from schemas.spec import JobSpec
+from schemas.spec import ContactTarget, JobSpec
 from solver.body import Body, build_body
 from solver.check import database_poses, resolve_pose
 from solver.database import MotionDatabase
+from solver.dynamics import GRAVITY, center_of_mass
 from solver.ground import FootGeometry, foot_geometry
-from solver.ik import LegChain, estimate_hinge_axis, leg_chain, leg_swivel, snap_axis, solve_leg
+from solver.ik import (
+    LegChain,
+    ReachLimit,
+    estimate_hinge_axis,
+    leg_chain,
+    leg_swivel,
+    snap_axis,
+    solve_leg,
+)
 from solver.kinematics import forward_kinematics, local_rotations
 from solver.pca import Basis, build_basis
 from solver.rotation import axis_rotation, euler_alternative, matrix_to_euler
@@ -45,6 +61,8 @@ SIDES = ("left", "right")
 # Seconds over which a leg's IK correction fades after lift-off and before touchdown, so
 # that leg angles do not jump where IK hands over to the PCA space.
 BLEND_TIME = 0.1
+# Stance knees stay 3 degrees from straight, with 1 mm of smoothing (solver.ik.ReachLimit).
+REACH_LIMIT = ReachLimit(min_flexion=math.radians(3.0), softness=1e-3)
 
 
 def blend_layout(times: np.ndarray, down: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -67,13 +85,18 @@ def blend_layout(times: np.ndarray, down: np.ndarray) -> tuple[np.ndarray, np.nd
 class Problem:
     """Everything constant about one job, built once (see module doc).
 
-    times: ``(S,)`` seconds; down: ``(S, 2)`` bool, feet in contact per sample;
-    spline: ``(S, K)`` evaluation matrix; targets: ``(S, 2, 3)`` world support centres
-    of the feet (where a foot is up: those of its nearest stance sample); facing:
-    ``(S, 2)`` radians; blend_index, blend_weight: ``(S, 2)`` each sample's nearest stance
-    sample of each foot and the weight of that stance's IK correction there (1 in stance,
-    fading over :data:`BLEND_TIME` in the air); start, end: ``(C,)`` channels of
-    the start and end poses (metres, radians); initial: ``(N,)`` the initial guess.
+    times: ``(S,)`` seconds; quadrature: ``(S,)`` trapezoid weights (seconds) of the
+    integrals of Equations 6-8; d1, d2: ``(S, S)`` first and second difference matrices
+    on ``times``; down: ``(S, 2)`` bool, feet in contact per sample; flight: ``(S,)``
+    bool, no foot down; flight_phase: ``(S,)`` the flight (``0..F-1``) each flight
+    sample is in, -1 elsewhere; flight_window: ``(F, 2)`` seconds of lift-off and
+    touchdown; lift_off, touchdown: ``(F,)`` their samples; spline: ``(S, K)``
+    evaluation matrix; targets: ``(S, 2, 3)`` world support centres of the feet (where a
+    foot is up: those of its nearest stance sample); facing: ``(S, 2)`` radians;
+    blend_index, blend_weight: ``(S, 2)`` each sample's nearest stance sample of each
+    foot and the weight of that stance's IK correction there (1 in stance, fading over
+    :data:`BLEND_TIME` in the air); start, end: ``(C,)`` channels of the start and end
+    poses (metres, radians); initial: ``(N,)`` the initial guess.
     """
 
     spec: JobSpec
@@ -83,8 +106,15 @@ class Problem:
     feet: tuple[FootGeometry, FootGeometry]
     legs: tuple[LegChain, LegChain]
     times: Tensor
+    quadrature: Tensor
+    d1: Tensor
+    d2: Tensor
     down: Tensor
     flight: Tensor
+    flight_phase: Tensor
+    flight_window: Tensor
+    lift_off: Tensor
+    touchdown: Tensor
     spline: Tensor
     targets: Tensor
     facing: Tensor
@@ -100,12 +130,12 @@ class Problem:
         return int(self.times.shape[0])
 
     @property
-    def dt(self) -> float:
-        return float(self.times[1] - self.times[0])
-
-    @property
     def control_points(self) -> int:
         return int(self.spline.shape[1])
+
+    @property
+    def flights(self) -> int:
+        return int(self.flight_window.shape[0])
 
     @property
     def d(self) -> int:
@@ -123,6 +153,7 @@ class Problem:
             "mean": 0 if self.fixed_mean else self.n,
             "root": K * 3,
             "swivel": K * 2,
+            "ballistic": self.flights * 6,
         }
 
     @property
@@ -145,12 +176,16 @@ class Problem:
 @dataclass(frozen=True)
 class Unknowns:
     """The unknown vector split into its blocks, batched: coefficients ``(B, K, d)``,
-    mean ``(B, n)``, root ``(B, K, 3)``, swivel ``(B, K, 2)``."""
+    mean ``(B, n)``, root ``(B, K, 3)``, swivel ``(B, K, 2)``, and per flight the centre
+    of mass ``lift_off_com (B, F, 3)`` and velocity ``lift_off_velocity (B, F, 3)`` at
+    lift-off."""
 
     coefficients: Tensor
     mean: Tensor
     root: Tensor
     swivel: Tensor
+    lift_off_com: Tensor
+    lift_off_velocity: Tensor
 
 
 def split_unknowns(problem: Problem, x: Tensor) -> Unknowns:
@@ -163,53 +198,86 @@ def split_unknowns(problem: Problem, x: Tensor) -> Unknowns:
         if problem.fixed_mean
         else parts["mean"]
     )
+    ballistic = parts["ballistic"].reshape(B, problem.flights, 2, 3)
     return Unknowns(
         coefficients=parts["coefficients"].reshape(B, K, problem.d),
         mean=mean,
         root=parts["root"].reshape(B, K, 3),
         swivel=parts["swivel"].reshape(B, K, 2),
+        lift_off_com=ballistic[:, :, 0],
+        lift_off_velocity=ballistic[:, :, 1],
     )
 
 
 # -- building a problem ---------------------------------------------------------------
 
+# Two times closer than this are the same instant (a sample on a phase boundary).
+TIME_EPS = 1e-9
 
-def phase_samples(spec: JobSpec) -> tuple[np.ndarray, np.ndarray, list[int]]:
-    """Sample times ``(S,)`` at ``spec.solver.sample_fps`` over the fixed phase durations,
-    each sample's phase index ``(S,)`` and the phase of every sample."""
+
+def phase_bounds(spec: JobSpec) -> np.ndarray:
+    """``(P + 1,)`` start times of the phases and the end time, seconds."""
     durations = [p.duration for p in spec.phases]
     if any(d is None for d in durations):
         raise ValueError(
             "phases with free durations are not solved yet: give every phase a duration"
         )
-    bounds = np.cumsum([0.0, *[float(d) for d in durations if d is not None]])
-    total = float(bounds[-1])
-    S = max(round(total * spec.solver.sample_fps), 3) + 1
-    times = np.linspace(0.0, total, S)
-    index = np.clip(np.searchsorted(bounds, times, side="right") - 1, 0, len(durations) - 1)
-    return times, index, list(index)
+    return np.cumsum([0.0, *[float(d) for d in durations if d is not None]])
 
 
-def contact_layout(
-    spec: JobSpec, phase_of: np.ndarray
-) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """Per sample: feet down ``(S, 2)``, support-centre targets ``(S, 2, 3)`` and facing
-    ``(S, 2)`` radians."""
-    S = len(phase_of)
+def phase_samples(spec: JobSpec) -> np.ndarray:
+    """Sample times ``(S,)``: every phase divided evenly at about ``spec.solver.sample_fps``
+    (a flight into at least two steps, so it has an inner sample), boundaries included."""
+    bounds = phase_bounds(spec)
+    pieces = [np.zeros(1)]
+    for phase, t0, t1 in zip(spec.phases, bounds[:-1], bounds[1:], strict=True):
+        steps = max(round((t1 - t0) * spec.solver.sample_fps), 2 if phase.is_flight else 1)
+        pieces.append(np.linspace(t0, t1, steps + 1)[1:])
+    times = np.concatenate(pieces)
+    if len(times) < 4:
+        times = np.linspace(0.0, bounds[-1], 4)
+    return times
+
+
+def flight_windows(spec: JobSpec) -> np.ndarray:
+    """``(F, 2)`` lift-off and touchdown times of the flight phases; a flight must lie
+    between two phases on the ground."""
+    bounds = phase_bounds(spec)
+    windows = []
+    for i, phase in enumerate(spec.phases):
+        if not phase.is_flight:
+            continue
+        if i == 0 or i == len(spec.phases) - 1:
+            raise ValueError(f"phase {i}: a motion must begin and end with a contact")
+        if spec.phases[i - 1].is_flight or spec.phases[i + 1].is_flight:
+            raise ValueError(f"phase {i}: two flight phases in a row make one flight")
+        windows.append((bounds[i], bounds[i + 1]))
+    return np.array(windows, dtype=np.float64).reshape(-1, 2)
+
+
+def _check_contact(i: int, contact: ContactTarget) -> None:
+    if contact.limb not in ("left_foot", "right_foot"):
+        raise ValueError(f"phase {i}: hand contacts ({contact.limb}) are not solved yet")
+    if contact.part != "whole":
+        raise ValueError(f"phase {i}: only whole-foot contacts are solved yet, not {contact.part}")
+    if contact.position is None or contact.facing_deg is None:
+        raise ValueError(f"phase {i}: {contact.limb} needs a position and a facing_deg")
+
+
+def contact_layout(spec: JobSpec, times: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """At ``times (S,)``: feet down ``(S, 2)``, support-centre targets ``(S, 2, 3)`` and
+    facing ``(S, 2)`` radians. A time on a phase boundary belongs to both phases; its
+    target is the earlier phase's."""
+    bounds = phase_bounds(spec)
+    S = len(times)
     down = np.zeros((S, 2), dtype=bool)
     targets = np.zeros((S, 2, 3))
     facing = np.zeros((S, 2))
-    for i, phase in enumerate(spec.phases):
-        rows = phase_of == i
-        for contact in phase.contacts:
-            if contact.limb not in ("left_foot", "right_foot"):
-                raise ValueError(f"phase {i}: hand contacts ({contact.limb}) are not solved yet")
-            if contact.part != "whole":
-                raise ValueError(
-                    f"phase {i}: only whole-foot contacts are solved yet, not {contact.part}"
-                )
-            if contact.position is None or contact.facing_deg is None:
-                raise ValueError(f"phase {i}: {contact.limb} needs a position and a facing_deg")
+    for i in reversed(range(len(spec.phases))):
+        rows = (times >= bounds[i] - TIME_EPS) & (times <= bounds[i + 1] + TIME_EPS)
+        for contact in spec.phases[i].contacts:
+            _check_contact(i, contact)
+            assert contact.position is not None and contact.facing_deg is not None
             side = 0 if contact.limb == "left_foot" else 1
             down[rows, side] = True
             targets[rows, side] = (contact.position[0], 0.0, contact.position[1])
@@ -236,8 +304,10 @@ def _initial_guess(
     end: np.ndarray,
     swivels: np.ndarray,
     fixed_mean: bool,
+    flights: int,
 ) -> np.ndarray:
-    """Section 5: the parameters of the start and end poses, linearly interpolated."""
+    """Section 5: the parameters of the start and end poses, linearly interpolated (the
+    lift-off states are zero here and set by :func:`_ballistic_guess`)."""
     index = list(basis.channel_index)
     a0, a1 = basis.project(start[index]), basis.project(end[index])
     w = (times / times[-1])[:, None]
@@ -247,8 +317,25 @@ def _initial_guess(
     parts = [coefficients.ravel()]
     if not fixed_mean:
         parts.append(basis.mean)
-    parts += [root.ravel(), swivel.ravel()]
+    parts += [root.ravel(), swivel.ravel(), np.zeros(6 * flights)]
     return np.concatenate(parts)
+
+
+def _ballistic_guess(problem: Problem) -> Tensor:
+    """The initial guess with each flight's parabola through the stance centres of mass
+    at lift-off and touchdown."""
+    x = problem.initial[None].clone()
+    if problem.flights == 0:
+        return x[0]
+    with torch.no_grad():
+        gap = trajectory(problem, x).flight_gap[0]  # (F, 2, 3), parabola at zero
+    duration = (problem.flight_window[:, 1] - problem.flight_window[:, 0])[:, None]
+    gravity = torch.tensor(GRAVITY, dtype=x.dtype)
+    # With zero unknowns the parabola is 0.5 g t^2, so the gaps are the stance COMs less it.
+    c0, c1 = gap[:, 0], gap[:, 1] + 0.5 * gravity * duration**2
+    v0 = (c1 - c0) / duration - 0.5 * gravity * duration
+    ballistic = torch.stack((c0, v0), dim=1).flatten()
+    return torch.cat((x[0, : -ballistic.numel()], ballistic))
 
 
 def pose_swivels(
@@ -283,19 +370,64 @@ def fill_targets(
     return targets[index, sides], facing[index, sides]
 
 
-def grid_fields(
-    spec: JobSpec, times: np.ndarray, phase_of: np.ndarray, control_points: int
-) -> dict[str, Tensor]:
-    """The :class:`Problem` fields that depend on the sample times ``(S,)`` (each in its
-    phase ``phase_of (S,)``): contacts, targets, IK blending and the spline matrix."""
-    down, targets, facing = contact_layout(spec, phase_of)
+def difference_weights(points: np.ndarray, at: float, order: int) -> np.ndarray:
+    """Weights of the finite difference of ``order`` at ``at`` from values at ``points``
+    (exact on polynomials of degree ``len(points) - 1``)."""
+    h = points - at
+    scale = max(float(np.abs(h).max()), TIME_EPS)
+    vandermonde = np.vander(h / scale, increasing=True).T
+    rhs = np.zeros(len(points))
+    rhs[order] = math.factorial(order)
+    return np.linalg.solve(vandermonde, rhs) / scale**order
+
+
+def difference_matrices(times: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """``(S, S)`` first and second differences on ``times (S,)``, ``S >= 4``: three-point
+    central stencils inside, four-point one-sided ones at the ends; both exact on
+    quadratics (the second differences of a parabola are its acceleration)."""
+    S = len(times)
+    d1, d2 = np.zeros((S, S)), np.zeros((S, S))
+    for i in range(S):
+        lo = min(max(i - 1, 0), S - 3)
+        d1[i, lo : lo + 3] = difference_weights(times[lo : lo + 3], times[i], 1)
+        if 0 < i < S - 1:
+            d2[i, i - 1 : i + 2] = difference_weights(times[i - 1 : i + 2], times[i], 2)
+        else:
+            lo = 0 if i == 0 else S - 4
+            d2[i, lo : lo + 4] = difference_weights(times[lo : lo + 4], times[i], 2)
+    return d1, d2
+
+
+def trapezoid_weights(times: np.ndarray) -> np.ndarray:
+    """``(S,)`` weights of the trapezoid rule on ``times``."""
+    steps = np.diff(times)
+    return np.concatenate(([0.0], steps)) / 2 + np.concatenate((steps, [0.0])) / 2
+
+
+def grid_fields(spec: JobSpec, times: np.ndarray, control_points: int) -> dict[str, Tensor]:
+    """The :class:`Problem` fields that depend on the sample times ``(S,)``: contacts,
+    flights, targets, IK blending, differences and the spline matrix."""
+    down, targets, facing = contact_layout(spec, times)
     blend_index, blend_weight = blend_layout(times, down)
     targets, facing = fill_targets(targets, facing, blend_index)
+    windows = flight_windows(spec)
+    flight = ~down.any(axis=1)
+    inside = (times[:, None] > windows[None, :, 0]) & (times[:, None] < windows[None, :, 1])
+    flight_phase = np.where(flight & inside.any(axis=1), inside.argmax(axis=1), -1)
     spline = UniformBSpline(control_points, 0.0, float(times[-1]))
+    d1, d2 = difference_matrices(times)
+    nearest = np.abs(times[None, None, :] - windows[:, :, None]).argmin(axis=-1)
     return {
         "times": float_tensor(times),
+        "quadrature": float_tensor(trapezoid_weights(times)),
+        "d1": float_tensor(d1),
+        "d2": float_tensor(d2),
         "down": torch.tensor(down),
-        "flight": torch.tensor(~down.any(axis=1)),
+        "flight": torch.tensor(flight),
+        "flight_phase": torch.tensor(flight_phase),
+        "flight_window": float_tensor(windows),
+        "lift_off": torch.tensor(nearest[:, 0]),
+        "touchdown": torch.tensor(nearest[:, 1]),
         "spline": float_tensor(spline.basis(times, 0)),
         "targets": float_tensor(targets),
         "facing": float_tensor(facing),
@@ -306,11 +438,7 @@ def grid_fields(
 
 def with_times(problem: Problem, times: np.ndarray) -> Problem:
     """The same problem sampled at other ``times (S',)`` seconds (e.g. output frames)."""
-    durations = np.cumsum([0.0, *[float(p.duration or 0.0) for p in problem.spec.phases]])
-    phase_of = np.clip(
-        np.searchsorted(durations, times, side="right") - 1, 0, len(problem.spec.phases) - 1
-    )
-    fields = grid_fields(problem.spec, times, phase_of, problem.control_points)
+    fields = grid_fields(problem.spec, times, problem.control_points)
     return replace(problem, **fields)  # type: ignore[arg-type]
 
 
@@ -332,8 +460,8 @@ def build_problem(db: MotionDatabase, spec: JobSpec) -> Problem:
     body = build_body(skeleton, record.convention, total_mass=spec.character.mass_kg)
     basis = choose_basis(db, spec)
     basis.check_skeleton(skeleton, spec.character.clip)
-    times, phase_of, _ = phase_samples(spec)
-    grid = grid_fields(spec, times, phase_of, spec.solver.control_points)
+    times = phase_samples(spec)
+    grid = grid_fields(spec, times, spec.solver.control_points)
     spline = UniformBSpline(spec.solver.control_points, 0.0, float(times[-1]))
     poses = database_poses(db)
     start = resolve_pose(spec.start_pose, skeleton, poses, "start_pose")
@@ -345,8 +473,11 @@ def build_problem(db: MotionDatabase, spec: JobSpec) -> Problem:
         for side, chain in zip(SIDES, probe, strict=True)
     )
     swivels = np.stack([pose_swivels(skeleton, legs, start), pose_swivels(skeleton, legs, end)])  # type: ignore[arg-type]
-    initial = _initial_guess(basis, spline, times, start, end, swivels, spec.solver.fixed_mean)
-    return Problem(
+    flights = int(grid["flight_window"].shape[0])
+    initial = _initial_guess(
+        basis, spline, times, start, end, swivels, spec.solver.fixed_mean, flights
+    )
+    problem = Problem(
         spec=spec,
         skeleton=skeleton,
         body=body,
@@ -359,6 +490,7 @@ def build_problem(db: MotionDatabase, spec: JobSpec) -> Problem:
         initial=float_tensor(initial),
         fixed_mean=spec.solver.fixed_mean,
     )
+    return replace(problem, initial=_ballistic_guess(problem))
 
 
 # -- the motion of an unknown vector --------------------------------------------------
@@ -369,7 +501,9 @@ class Trajectory:
     """The sampled motion of a batch of unknowns.
 
     coefficients: ``(B, S, d)``; q, qd, qdd: ``(B, S, C)`` channels and their finite
-    differences; reach_violation: ``(B, S, 2)`` metres where IK could not reach.
+    differences; reach_violation: ``(B, S, 2)`` metres where IK could not reach;
+    flight_gap: ``(B, F, 2, 3)`` metres from each flight's parabola to the centre of mass
+    of the stance motion at lift-off and touchdown.
     """
 
     coefficients: Tensor
@@ -377,27 +511,14 @@ class Trajectory:
     qd: Tensor
     qdd: Tensor
     reach_violation: Tensor
+    flight_gap: Tensor
 
 
-def finite_differences(x: Tensor, dt: float) -> tuple[Tensor, Tensor]:
-    """Second-order first and second differences along axis 1 of ``x (B, S, ...)``,
-    one-sided at the ends."""
-    d1 = torch.cat(
-        (
-            (-3 * x[:, :1] + 4 * x[:, 1:2] - x[:, 2:3]) / (2 * dt),
-            (x[:, 2:] - x[:, :-2]) / (2 * dt),
-            (3 * x[:, -1:] - 4 * x[:, -2:-1] + x[:, -3:-2]) / (2 * dt),
-        ),
-        dim=1,
-    )
-    d2 = torch.cat(
-        (
-            (2 * x[:, :1] - 5 * x[:, 1:2] + 4 * x[:, 2:3] - x[:, 3:4]) / dt**2,
-            (x[:, 2:] - 2 * x[:, 1:-1] + x[:, :-2]) / dt**2,
-            (2 * x[:, -1:] - 5 * x[:, -2:-1] + 4 * x[:, -3:-2] - x[:, -4:-3]) / dt**2,
-        ),
-        dim=1,
-    )
+def finite_differences(problem: Problem, x: Tensor) -> tuple[Tensor, Tensor]:
+    """First and second differences of ``x (B, S, ...)`` along the samples."""
+    flat = x.flatten(2)
+    d1 = torch.einsum("ts,bsc->btc", problem.d1.to(x.dtype), flat).reshape(x.shape)
+    d2 = torch.einsum("ts,bsc->btc", problem.d2.to(x.dtype), flat).reshape(x.shape)
     return d1, d2
 
 
@@ -433,8 +554,44 @@ def trajectory(problem: Problem, x: Tensor) -> Trajectory:
     q = q.index_copy(-1, torch.arange(3), M @ u.root)
     swivel = M @ u.swivel  # (B, S, 2)
     q, violation = _legs_by_ik(problem, q, swivel)
-    qd, qdd = finite_differences(q, problem.dt)
-    return Trajectory(A, q, qd, qdd, violation)
+    q, gap = _ballistic_flight(problem, u, q)
+    qd, qdd = finite_differences(problem, q)
+    return Trajectory(A, q, qd, qdd, violation, gap)
+
+
+def parabola(u: Unknowns, flight: Tensor, elapsed: Tensor) -> Tensor:
+    """``(B, P, 3)`` centre of mass ``elapsed (P,)`` seconds after lift-off of flights
+    ``flight (P,)``."""
+    gravity = torch.tensor(GRAVITY, dtype=u.lift_off_com.dtype)
+    tau = elapsed[None, :, None].to(gravity.dtype)
+    return (
+        u.lift_off_com[:, flight] + u.lift_off_velocity[:, flight] * tau + 0.5 * gravity * tau * tau
+    )
+
+
+def _ballistic_flight(problem: Problem, u: Unknowns, q: Tensor) -> tuple[Tensor, Tensor]:
+    """Root positions at flight samples from the parabola and the angles, and each
+    parabola's gap to the stance centre of mass at lift-off and touchdown."""
+    F = problem.flights
+    if F == 0:
+        return q, q.new_zeros((q.shape[0], 0, 2, 3))
+    window = problem.flight_window.to(q.dtype)
+    ends = torch.stack((problem.lift_off, problem.touchdown), dim=1).flatten()  # (2F,)
+    which = torch.arange(F).repeat_interleave(2)
+    elapsed = (window - window[:, :1]).flatten()
+    stance_com = center_of_mass(problem.body, q[:, ends])
+    gap = (stance_com - parabola(u, which, elapsed)).reshape(q.shape[0], F, 2, 3)
+    samples = torch.nonzero(problem.flight_phase >= 0).flatten()
+    if samples.numel() == 0:
+        return q, gap
+    flight = problem.flight_phase[samples]
+    elapsed = problem.times[samples] - window[flight, 0]
+    pose = q[:, samples]
+    offset = center_of_mass(problem.body, pose) - pose[..., :3]
+    root = parabola(u, flight, elapsed) - offset
+    q = q.clone()
+    q[:, samples, :3] = root
+    return q, gap
 
 
 def ancestor_transforms(
@@ -494,7 +651,7 @@ def _legs_by_ik(problem: Problem, q: Tensor, swivel: Tensor) -> tuple[Tensor, Te
         ankle = problem.targets[:, side] - (R_foot @ centre[:, None])[..., 0]
         parent = skeleton.parents[leg.hip]
         solution = solve_leg(
-            leg, hips[leg.hip][1], hips[parent][0], ankle, R_foot, swivel[..., side]
+            leg, hips[leg.hip][1], hips[parent][0], ankle, R_foot, swivel[..., side], REACH_LIMIT
         )
         for joint, R in (
             (leg.hip, solution.hip),

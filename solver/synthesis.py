@@ -23,7 +23,7 @@ from solver.database import MotionDatabase
 from solver.dynamics import InverseDynamicsResult
 from solver.motion import Motion
 from solver.objective import ObjectiveTerms, evaluate_dynamics, objective_terms
-from solver.optimizer import MinimizeResult, OptimizerOptions, Progress, minimize
+from solver.optimizer import MinimizeResult, OptimizerOptions, Progress, WarmStart, minimize
 from solver.problem import (
     Problem,
     Trajectory,
@@ -113,12 +113,21 @@ def solve_stage(
     stage: int,
     options: OptimizerOptions,
     callback: Callable[[Progress], None] | None = None,
+    warm_start: WarmStart | None = None,
 ) -> tuple[MinimizeResult, StageReport]:
-    """Run one stage for a batch of unknowns ``x0 (B, N)`` of one problem structure."""
+    """Run one stage for a batch of unknowns ``x0 (B, N)`` of one problem structure; a
+    warm start carries the previous stage's multipliers and penalty (the constraints of
+    stage 1 come first in stage 2)."""
     evaluator = _Evaluator(problem, stage)
     started = time.perf_counter()
     result = minimize(
-        evaluator.fun, x0, eq=evaluator.eq, ineq=evaluator.ineq, options=options, callback=callback
+        evaluator.fun,
+        x0,
+        eq=evaluator.eq,
+        ineq=evaluator.ineq,
+        options=options,
+        callback=callback,
+        warm_start=warm_start,
     )
     with torch.no_grad():
         cons = _Evaluator(problem, stage).evaluate(result.x)[3]
@@ -158,17 +167,18 @@ def synthesize(
         problem = build_problem(db, spec)
         x = problem.initial[None].clone()
         stages = []
+        warm: WarmStart | None = None
         limit = spec.solver.time_limit_s
         for stage in (1, 2) if spec.solver.two_stages else (2,):
             options = OptimizerOptions(
                 max_iterations=spec.solver.max_iterations,
                 time_limit=limit,
-                tolerance_feasibility=1e-6,
-                tolerance_stationarity=1e-5,
+                tolerance_feasibility=spec.solver.feasibility_tolerance,
+                tolerance_stationarity=spec.solver.optimality_tolerance,
                 scale_constraints=False,
             )
-            result, report = solve_stage(problem, x, stage, options, callback)
-            x = result.x.detach().clone()
+            result, report = solve_stage(problem, x, stage, options, callback, warm)
+            x, warm = result.x.detach().clone(), result.warm_start()
             stages.append(report)
         with torch.no_grad():
             _, _, terms, _ = _Evaluator(problem, 2).evaluate(x)

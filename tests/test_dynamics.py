@@ -15,6 +15,7 @@ from solver.database import MotionDatabase
 from solver.dynamics import (
     ExternalForces,
     body_kinematics,
+    center_of_mass,
     dynamics_layout,
     generalized_forces,
     inverse_dynamics,
@@ -320,3 +321,25 @@ def test_wrong_shape_is_refused(db: MotionDatabase) -> None:
     x = torch.zeros(2, 5, dtype=torch.float64)
     with pytest.raises(ValueError, match="shape"):
         inverse_dynamics(body, x, x, x)
+
+
+def test_center_of_mass_matches_pinocchio(body: Body) -> None:
+    skeleton = body.skeleton
+    q, _, _ = random_state(body, 20, seed=7)
+    ours = center_of_mass(body, q)
+    model = pinocchio_model(body)
+    data = model.createData()
+    pos = [skeleton.position_channel_indices(0)[a] for a in "XYZ"]
+    for t in range(q.shape[0]):
+        pin_q = np.zeros(model.nq)
+        for j in range(skeleton.num_joints):
+            idx = list(skeleton.rotation_channel_indices(j))
+            R_loc = euler_to_matrix(q[t, idx], skeleton.rotation_order(j))
+            quat = matrix_to_quaternion(R_loc)[[1, 2, 3, 0]].numpy()
+            jm = model.joints[j + 1]
+            if j == 0:
+                pin_q[0:3], pin_q[3:7] = q[t, pos].numpy(), quat
+            else:
+                pin_q[jm.idx_q : jm.idx_q + 4] = quat
+        expected = pin.centerOfMass(model, data, pin_q)
+        np.testing.assert_allclose(ours[t].numpy(), expected, atol=1e-10)

@@ -3,6 +3,8 @@ parameter, recovered from poses, differentiable."""
 
 from __future__ import annotations
 
+import math
+
 import pytest
 import torch
 
@@ -138,3 +140,33 @@ def test_snap_axis_keeps_tilted_hinges_and_snaps_near_ones() -> None:
     assert snap_axis((-0.02, -0.9998, 0.0)) == (0.0, -1.0, 0.0)
     tilted = (0.94, 0.34, 0.0)  # 20 degrees off X: the CMU tibia axis
     assert snap_axis(tilted) == tilted
+
+
+def test_a_reach_limit_keeps_the_knee_bent_and_smooth(db: MotionDatabase) -> None:
+    """With a limit the knee stays ``min_flexion`` from straight: targets well inside are
+    met to within 0.02 softness, farther ones count as violation from ``4 softness``
+    short of the limit, and the flexion's slope stays bounded through the limit."""
+    from solver.ik import ReachLimit, knee_angle
+
+    _, chain, _ = hinge_pose(db, "13_11", "left")
+    limit = ReachLimit(min_flexion=math.radians(3.0), softness=1e-3)
+    longest = chain.distance_at(limit.min_flexion)
+    assert chain.distance_at(0.0) == pytest.approx(chain.reach)
+    inside = torch.tensor([longest - 0.05, longest - 4e-3], dtype=torch.float64)
+    exact, _ = knee_angle(chain, inside)
+    limited, violation = knee_angle(chain, inside, limit)
+    assert float(violation.abs().max()) == 0.0
+    extended, _ = knee_angle(chain, torch.tensor(chain.reach, dtype=torch.float64))
+    assert float((limited - exact).abs()[0]) < 1e-12
+    # 0.02 mm of reach near 3 degrees of flexion is about 1e-3 rad
+    assert float((limited - exact).abs()[1]) < 2e-3
+    d = torch.linspace(longest - 0.01, chain.reach + 0.05, 400, dtype=torch.float64)
+    d.requires_grad_(True)
+    theta, violation = knee_angle(chain, d, limit)
+    (slope,) = torch.autograd.grad(theta.sum(), d)
+    assert float(slope.abs().max()) < 1e3
+    flexion = (theta.detach() - extended).abs()
+    # (the straight reference itself is 1.4e-6 rad off: acos is clamped at 1 - 1e-12)
+    assert float(flexion.min()) > limit.min_flexion - 1e-5
+    expected = (d - (longest - 4e-3)).clamp_min(0.0)
+    assert torch.allclose(violation.detach(), expected.detach(), atol=1e-12)

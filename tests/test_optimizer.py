@@ -21,7 +21,7 @@ import torch
 from cyipopt import minimize_ipopt
 from torch import Tensor
 
-from solver import MinimizeResult, OptimizerOptions, Progress, Status, minimize
+from solver import MinimizeResult, OptimizerOptions, Progress, Status, WarmStart, minimize
 from tests.hock_schittkowski import PROBLEMS, HSProblem
 
 NumpyFunction = Callable[[np.ndarray], np.ndarray]
@@ -199,6 +199,34 @@ def test_multipliers_make_the_lagrangian_stationary() -> None:
     projected = torch.minimum(torch.maximum(x - grad, lower), upper) - x
     assert float(projected.abs().max()) <= 1e-6
     assert (result.multipliers_ineq >= 0).all()
+
+
+@pytest.mark.parametrize("name", ["hs71", "hs100"])
+def test_a_warm_start_at_the_solution_finishes_at_once(name: str) -> None:
+    """Restarting at a solution with its multipliers and penalty: converged again, to the
+    same point, in a fraction of the cold start's iterations."""
+    problem = PROBLEMS[name]
+    options = OptimizerOptions(tolerance_feasibility=1e-9, tolerance_stationarity=1e-9)
+    first = solve(problem, starts(problem)[:1], options=options)
+    assert first.status[0] is Status.CONVERGED
+    cold = solve(problem, first.x, options=options)
+    warm = solve(problem, first.x, options=options, warm_start=first.warm_start())
+    assert warm.status[0] is Status.CONVERGED
+    assert torch.allclose(warm.x, first.x, atol=1e-6)
+    assert int(warm.iterations[0]) * 3 <= max(int(cold.iterations[0]), 3)
+
+
+def test_a_warm_start_may_cover_the_first_constraints_only() -> None:
+    """A later stage appends constraints: their multipliers start at zero."""
+    problem = PROBLEMS["hs71"]
+    first = solve(problem, starts(problem)[:1])
+    partial = WarmStart(first.multipliers_eq[:, :1], first.multipliers_ineq[:, :0], first.penalty)
+    again = solve(problem, first.x, warm_start=partial)
+    assert again.status[0] is Status.CONVERGED
+    assert torch.allclose(again.x, first.x, atol=1e-5)
+    too_many = WarmStart(torch.zeros(1, 5), first.multipliers_ineq, first.penalty)
+    with pytest.raises(ValueError, match="multipliers_eq"):
+        solve(problem, first.x, warm_start=too_many)
 
 
 def test_bounds_only_matches_lbfgsb() -> None:

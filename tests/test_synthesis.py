@@ -4,14 +4,22 @@ from __future__ import annotations
 
 import math
 
+import numpy as np
 import pytest
 import torch
 
 from schemas.spec import BasisChoice, JobSpec
 from solver.bvh import format_bvh, parse_bvh
 from solver.database import MotionDatabase
+from solver.dynamics import GRAVITY, center_of_mass
 from solver.kinematics import forward_kinematics
-from solver.problem import build_problem, finite_differences, trajectory
+from solver.problem import (
+    build_problem,
+    difference_matrices,
+    phase_samples,
+    trajectory,
+    trapezoid_weights,
+)
 from solver.rotation import heading_angle
 from solver.sketch import spec_from_clip
 from solver.synthesis import _Evaluator, synthesize
@@ -32,15 +40,30 @@ def spec(db: MotionDatabase) -> JobSpec:
     )
 
 
-def test_finite_differences_are_exact_on_quadratics() -> None:
-    t = torch.linspace(0.0, 1.0, 11, dtype=torch.float64)
-    x = (3.0 * t * t - 2.0 * t + 1.0)[None, :, None]
-    d1, d2 = finite_differences(x, float(t[1] - t[0]))
-    assert torch.allclose(d1[0, :, 0], 6.0 * t - 2.0, atol=1e-10)
-    assert torch.allclose(d2[0, :, 0], torch.full_like(t, 6.0), atol=1e-8)
+def test_differences_on_an_uneven_grid_are_exact_on_quadratics() -> None:
+    t = np.concatenate((np.linspace(0.0, 0.4, 5), np.linspace(0.4, 0.5, 4)[1:], [0.8, 1.0]))
+    d1, d2 = difference_matrices(t)
+    x = 3.0 * t * t - 2.0 * t + 1.0
+    np.testing.assert_allclose(d1 @ x, 6.0 * t - 2.0, atol=1e-9)
+    np.testing.assert_allclose(d2 @ x, np.full_like(t, 6.0), atol=1e-7)
+    np.testing.assert_allclose(d1 @ np.ones_like(t), 0.0, atol=1e-9)
+    cubic = t**3
+    interior = slice(1, -1)
+    # Central differences on uneven steps are first-order for a cubic, as theory says.
+    assert np.abs((d2 @ cubic - 6 * t)[interior]).max() < 6 * np.diff(t).max()
+    assert trapezoid_weights(t).sum() == pytest.approx(t[-1])
 
 
-def test_contacts_hold_exactly_where_ik_reaches(db: MotionDatabase, spec: JobSpec) -> None:
+def test_phase_boundaries_fall_on_samples(spec: JobSpec) -> None:
+    times = phase_samples(spec)
+    bounds = np.cumsum([0.0, *[p.duration for p in spec.phases]])
+    for b in bounds:
+        assert np.abs(times - b).min() < 1e-12
+    assert np.all(np.diff(times) > 0)
+
+
+def test_contacts_hold_where_ik_reaches(db: MotionDatabase, spec: JobSpec) -> None:
+    """Within 0.02 x the reach limit's softness (solver.ik.ReachLimit) of the targets."""
     problem = build_problem(db, spec)
     motion = trajectory(problem, problem.initial[None])
     fk = forward_kinematics(problem.skeleton, motion.q[0])
@@ -49,7 +72,7 @@ def test_contacts_hold_exactly_where_ik_reaches(db: MotionDatabase, spec: JobSpe
         R = fk.rotation[:, foot.joint]
         centre = fk.position[:, foot.joint] + (R @ torch.tensor(foot.centre))
         ok = problem.down[:, side] & (motion.reach_violation[0, :, side] == 0)
-        assert torch.allclose(centre[ok], problem.targets[ok, side], atol=1e-9)
+        assert torch.allclose(centre[ok], problem.targets[ok, side], atol=2e-5)
         yaw = heading_angle(R[ok])
         assert torch.allclose(
             torch.cos(yaw - problem.facing[ok, side]), torch.ones_like(yaw), atol=1e-9
@@ -60,18 +83,41 @@ def test_contacts_hold_exactly_where_ik_reaches(db: MotionDatabase, spec: JobSpe
 
 def test_problem_layout(db: MotionDatabase, spec: JobSpec) -> None:
     problem = build_problem(db, spec)
-    assert problem.samples == math.floor(sum(p.duration for p in spec.phases) * 15.0 + 0.5) + 1
+    steps = [max(round(p.duration * 15.0), 2 if p.is_flight else 1) for p in spec.phases]
+    assert problem.samples == sum(steps) + 1
     assert (
         problem.num_unknowns
         == problem.initial.shape[0]
-        == 10 * problem.d + problem.n + 10 * 3 + 10 * 2
+        == 10 * problem.d + problem.n + 10 * 3 + 10 * 2 + 6 * problem.flights
     )
+    assert problem.flights == 1
     assert bool(problem.flight.any()) and bool(problem.down.all(-1).any())
     free = spec.model_copy(
         update={"phases": [p.model_copy(update={"duration": None}) for p in spec.phases]}
     )
     with pytest.raises(ValueError, match="free durations"):
         build_problem(db, free)
+
+
+def test_flight_is_ballistic_and_starts_at_the_stance_motion(
+    db: MotionDatabase, spec: JobSpec
+) -> None:
+    """In flight the centre of mass is on the parabola of the lift-off unknowns (second
+    differences equal gravity exactly), and the initial guess's parabola meets the stance
+    centre of mass at lift-off and touchdown."""
+    problem = build_problem(db, spec)
+    motion = trajectory(problem, problem.initial[None])
+    assert float(motion.flight_gap.abs().max()) < 1e-12
+    com = center_of_mass(problem.body, motion.q[0])
+    inner = torch.nonzero(problem.flight).flatten()
+    inner = inner[(inner > 0) & (inner < problem.samples - 1)]
+    acceleration = (problem.d2 @ com)[inner]
+    gravity = torch.tensor(GRAVITY, dtype=torch.float64).expand_as(acceleration)
+    assert torch.allclose(acceleration, gravity, atol=1e-9)
+    # the samples on either side of the flight are the stance samples at lift-off/touchdown
+    assert not bool(problem.flight[problem.lift_off].any())
+    assert not bool(problem.flight[problem.touchdown].any())
+    assert bool(problem.flight[problem.lift_off + 1].all())
 
 
 def test_evaluator_computes_each_point_once(db: MotionDatabase, spec: JobSpec) -> None:
