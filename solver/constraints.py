@@ -3,8 +3,7 @@
 User constraints: start and end poses, projected into the space (``A(0)`` and ``A(T)``
 equal the projections of the poses, the root at their positions), contacts (met
 exactly by IK; what IK cannot reach is an inequality), the peak height of the centre of
-mass in flight. Kinematics: each flight's parabola starts and ends at the stance centre
-of mass. Physics: in flight the root's residual torque about the centre of mass vanishes
+mass in flight. Physics: in flight the root's residual torque about the centre of mass vanishes
 (angular momentum is conserved); in stance (second stage only) the ground
 force of each foot after the Ko-Badler split pushes, stays in the friction cone, and
 has its centre of pressure inside the foot. Forces are scaled by body weight, torques by
@@ -58,12 +57,6 @@ def pose_constraints(problem: Problem, x: Tensor, motion: Trajectory) -> tuple[T
         + ["end_root"] * 3
     )
     return torch.cat(parts, dim=-1), names
-
-
-def continuity_constraints(motion: Trajectory) -> tuple[Tensor, list[str]]:
-    """Each flight's parabola meets the stance centre of mass at lift-off and touchdown."""
-    gap = motion.flight_gap.flatten(1)
-    return gap, ["flight_continuity"] * gap.shape[1]
 
 
 def flight_constraints(
@@ -124,7 +117,8 @@ def ground_constraints(
     mu = problem.spec.solver.friction
     push = -fy
     cone = ft2 - mu * mu * fy * fy
-    margins = _edge_margins(problem, k, rows, split.cop)  # (B, S, 2, 4)
+    margins = _edge_margins(problem, k, rows, centre, split.force[..., 1], split.pressure_moment)
+    margins = margins / weight  # (B, S, 2, 4)
     inactive = -torch.ones_like(push)
     down = problem.down[None]
     values = [torch.where(down, push, inactive), torch.where(down, cone, inactive)]
@@ -134,11 +128,16 @@ def ground_constraints(
     return stacked.flatten(1), names * (stacked.shape[1] * 2)
 
 
-def _edge_margins(problem: Problem, k, rows: list[int], cop: Tensor) -> Tensor:  # type: ignore[no-untyped-def]
-    """Signed distance of each foot's COP inside each edge of its support polygon."""
+def _edge_margins(  # type: ignore[no-untyped-def]
+    problem: Problem, k, rows: list[int], centre: Tensor, fy: Tensor, pressure_moment: Tensor
+) -> Tensor:
+    """Each foot's signed distance of its centre of pressure inside each edge of its
+    support polygon times the normal force ``fy (B, S, 2)``, N m ``(B, S, 2, 4)``: linear
+    in the ground wrench (with ``fy >= 0`` the same condition as the centre of pressure
+    inside, without dividing by a force that vanishes at lift-off)."""
     out = []
     for side, (foot, row) in enumerate(zip(problem.feet, rows, strict=True)):
-        local = torch.tensor(foot.polygon, dtype=cop.dtype)  # (4, 3)
+        local = torch.tensor(foot.polygon, dtype=fy.dtype)  # (4, 3)
         corners = (
             k.origin[..., row, None, :]
             + (k.rotation[..., row, None, :, :] @ local[..., None])[..., 0]
@@ -146,8 +145,11 @@ def _edge_margins(problem: Problem, k, rows: list[int], cop: Tensor) -> Tensor: 
         a = corners[..., [0, 2]]
         b = torch.roll(a, -1, dims=-2)
         edge = b - a
-        rel = cop[..., side, None, [0, 2]] - a
-        cross = edge[..., 0] * rel[..., 1] - edge[..., 1] * rel[..., 0]
+        weighted = (
+            fy[..., side, None, None] * (centre[..., side, None, [0, 2]] - a)
+            + pressure_moment[..., side, None, [0, 2]]
+        )
+        cross = edge[..., 0] * weighted[..., 1] - edge[..., 1] * weighted[..., 0]
         area = (
             edge[..., 0] * torch.roll(edge, -1, -2)[..., 1]
             - edge[..., 1] * torch.roll(edge, -1, -2)[..., 0]
@@ -168,7 +170,6 @@ def constraints(
     (flight momentum, ground forces), as the paper's Section 4.3 found best."""
     eq_parts = [
         pose_constraints(problem, x, motion),
-        continuity_constraints(motion),
         height_constraint(problem, dynamics),
     ]
     ineq_parts = [reach_constraints(motion)]

@@ -97,7 +97,10 @@ class FootWrenches:
     ground; moment: ``(..., 2)`` free moment about the vertical at the centre of
     pressure, N m; share: ``(..., 2)`` fraction of the load; friction_ratio:
     ``(..., 2)`` tangential over normal force (inf where the normal force is not
-    positive: the foot would have to pull on the ground).
+    positive: the foot would have to pull on the ground); pressure_moment: ``(..., 2, 3)``
+    the centre of pressure's offset from the support centre times the normal force,
+    ``(n_z, 0, -n_x)`` N m: what the centre of pressure is made of, finite and smooth
+    where the normal force vanishes and the centre of pressure is not.
     """
 
     force: Tensor
@@ -105,6 +108,7 @@ class FootWrenches:
     moment: Tensor
     share: Tensor
     friction_ratio: Tensor
+    pressure_moment: Tensor
 
 
 def load_shares(com: Tensor, centres: Tensor, down: Tensor) -> Tensor:
@@ -157,4 +161,7 @@ def split_ground_wrench(
         moment=torch.where(zero, torch.zeros_like(moment_y), moment_y),
         share=share,
         friction_ratio=torch.where(zero, torch.zeros_like(ratio), ratio),
+        pressure_moment=torch.stack(
+            (foot_moment[..., 2], torch.zeros_like(dx), -foot_moment[..., 0]), dim=-1
+        ),
     )

@@ -6,18 +6,19 @@ job, are the B-spline control points of
 * the PCA coefficients ``A(t)`` (``K x d``), with ``Q(t) = Qm + B A(t)`` (Equation 1),
 * the mean pose ``Qm`` (``n``; held at the basis mean when the spec asks),
 * the root position ``p(t)`` (``K x 3``),
-* the knee swivel of each leg ``P(t)`` (``K x 2``, Section 4.2),
-* per flight phase, the centre of mass at lift-off and the lift-off velocity (``2 x 3``).
+* the knee swivel of each leg ``P(t)`` (``K x 2``, Section 4.2).
 
 At the samples where a foot is on the ground its leg's hip, knee and ankle angles are not
 taken from the PCA space but from analytic IK (:mod:`solver.ik`) to the contact target,
 so contacts hold exactly and the motion may leave the space there (Equations 3-4).
 
 As in the paper, the root spline ``p(t)`` only counts in stance: in flight the centre of
-mass follows the ballistic parabola of its lift-off state, and the root follows from that
-centre of mass and the angles, so linear momentum changes by gravity alone by
-construction. Continuity constraints tie each parabola to the stance motion at lift-off
-and touchdown (:mod:`solver.constraints`).
+mass follows a ballistic parabola and the root follows from that centre of mass and the
+angles, so linear momentum changes by gravity alone by construction. The parabola is the
+one through the stance motion's centre of mass at lift-off and at touchdown (which fixes
+the lift-off velocity), so the motion is continuous without unknowns or constraints of its
+own; a lift-off velocity that the stance motion does not lead into shows up as
+acceleration at the boundary samples, which the objective penalizes.
 
 The samples divide every phase evenly at about ``sample_fps``, so that lift-off and
 touchdown fall on samples; a sample on a phase boundary is in contact with every foot that
@@ -153,7 +154,6 @@ class Problem:
             "mean": 0 if self.fixed_mean else self.n,
             "root": K * 3,
             "swivel": K * 2,
-            "ballistic": self.flights * 6,
         }
 
     @property
@@ -176,16 +176,12 @@ class Problem:
 @dataclass(frozen=True)
 class Unknowns:
     """The unknown vector split into its blocks, batched: coefficients ``(B, K, d)``,
-    mean ``(B, n)``, root ``(B, K, 3)``, swivel ``(B, K, 2)``, and per flight the centre
-    of mass ``lift_off_com (B, F, 3)`` and velocity ``lift_off_velocity (B, F, 3)`` at
-    lift-off."""
+    mean ``(B, n)``, root ``(B, K, 3)``, swivel ``(B, K, 2)``."""
 
     coefficients: Tensor
     mean: Tensor
     root: Tensor
     swivel: Tensor
-    lift_off_com: Tensor
-    lift_off_velocity: Tensor
 
 
 def split_unknowns(problem: Problem, x: Tensor) -> Unknowns:
@@ -198,14 +194,11 @@ def split_unknowns(problem: Problem, x: Tensor) -> Unknowns:
         if problem.fixed_mean
         else parts["mean"]
     )
-    ballistic = parts["ballistic"].reshape(B, problem.flights, 2, 3)
     return Unknowns(
         coefficients=parts["coefficients"].reshape(B, K, problem.d),
         mean=mean,
         root=parts["root"].reshape(B, K, 3),
         swivel=parts["swivel"].reshape(B, K, 2),
-        lift_off_com=ballistic[:, :, 0],
-        lift_off_velocity=ballistic[:, :, 1],
     )
 
 
@@ -304,10 +297,8 @@ def _initial_guess(
     end: np.ndarray,
     swivels: np.ndarray,
     fixed_mean: bool,
-    flights: int,
 ) -> np.ndarray:
-    """Section 5: the parameters of the start and end poses, linearly interpolated (the
-    lift-off states are zero here and set by :func:`_ballistic_guess`)."""
+    """Section 5: the parameters of the start and end poses, linearly interpolated."""
     index = list(basis.channel_index)
     a0, a1 = basis.project(start[index]), basis.project(end[index])
     w = (times / times[-1])[:, None]
@@ -317,25 +308,8 @@ def _initial_guess(
     parts = [coefficients.ravel()]
     if not fixed_mean:
         parts.append(basis.mean)
-    parts += [root.ravel(), swivel.ravel(), np.zeros(6 * flights)]
+    parts += [root.ravel(), swivel.ravel()]
     return np.concatenate(parts)
-
-
-def _ballistic_guess(problem: Problem) -> Tensor:
-    """The initial guess with each flight's parabola through the stance centres of mass
-    at lift-off and touchdown."""
-    x = problem.initial[None].clone()
-    if problem.flights == 0:
-        return x[0]
-    with torch.no_grad():
-        gap = trajectory(problem, x).flight_gap[0]  # (F, 2, 3), parabola at zero
-    duration = (problem.flight_window[:, 1] - problem.flight_window[:, 0])[:, None]
-    gravity = torch.tensor(GRAVITY, dtype=x.dtype)
-    # With zero unknowns the parabola is 0.5 g t^2, so the gaps are the stance COMs less it.
-    c0, c1 = gap[:, 0], gap[:, 1] + 0.5 * gravity * duration**2
-    v0 = (c1 - c0) / duration - 0.5 * gravity * duration
-    ballistic = torch.stack((c0, v0), dim=1).flatten()
-    return torch.cat((x[0, : -ballistic.numel()], ballistic))
 
 
 def pose_swivels(
@@ -417,6 +391,8 @@ def grid_fields(spec: JobSpec, times: np.ndarray, control_points: int) -> dict[s
     spline = UniformBSpline(control_points, 0.0, float(times[-1]))
     d1, d2 = difference_matrices(times)
     nearest = np.abs(times[None, None, :] - windows[:, :, None]).argmin(axis=-1)
+    if windows.size and np.abs(times[nearest] - windows).max() > TIME_EPS:
+        raise ValueError("the sample times must include every lift-off and touchdown")
     return {
         "times": float_tensor(times),
         "quadrature": float_tensor(trapezoid_weights(times)),
@@ -473,11 +449,8 @@ def build_problem(db: MotionDatabase, spec: JobSpec) -> Problem:
         for side, chain in zip(SIDES, probe, strict=True)
     )
     swivels = np.stack([pose_swivels(skeleton, legs, start), pose_swivels(skeleton, legs, end)])  # type: ignore[arg-type]
-    flights = int(grid["flight_window"].shape[0])
-    initial = _initial_guess(
-        basis, spline, times, start, end, swivels, spec.solver.fixed_mean, flights
-    )
-    problem = Problem(
+    initial = _initial_guess(basis, spline, times, start, end, swivels, spec.solver.fixed_mean)
+    return Problem(
         spec=spec,
         skeleton=skeleton,
         body=body,
@@ -490,7 +463,6 @@ def build_problem(db: MotionDatabase, spec: JobSpec) -> Problem:
         initial=float_tensor(initial),
         fixed_mean=spec.solver.fixed_mean,
     )
-    return replace(problem, initial=_ballistic_guess(problem))
 
 
 # -- the motion of an unknown vector --------------------------------------------------
@@ -502,8 +474,7 @@ class Trajectory:
 
     coefficients: ``(B, S, d)``; q, qd, qdd: ``(B, S, C)`` channels and their finite
     differences; reach_violation: ``(B, S, 2)`` metres where IK could not reach;
-    flight_gap: ``(B, F, 2, 3)`` metres from each flight's parabola to the centre of mass
-    of the stance motion at lift-off and touchdown.
+    lift_off_velocity: ``(B, F, 3)`` of the centre of mass, each flight's.
     """
 
     coefficients: Tensor
@@ -511,7 +482,7 @@ class Trajectory:
     qd: Tensor
     qdd: Tensor
     reach_violation: Tensor
-    flight_gap: Tensor
+    lift_off_velocity: Tensor
 
 
 def finite_differences(problem: Problem, x: Tensor) -> tuple[Tensor, Tensor]:
@@ -554,44 +525,35 @@ def trajectory(problem: Problem, x: Tensor) -> Trajectory:
     q = q.index_copy(-1, torch.arange(3), M @ u.root)
     swivel = M @ u.swivel  # (B, S, 2)
     q, violation = _legs_by_ik(problem, q, swivel)
-    q, gap = _ballistic_flight(problem, u, q)
+    q, velocity = _ballistic_flight(problem, q)
     qd, qdd = finite_differences(problem, q)
-    return Trajectory(A, q, qd, qdd, violation, gap)
+    return Trajectory(A, q, qd, qdd, violation, velocity)
 
 
-def parabola(u: Unknowns, flight: Tensor, elapsed: Tensor) -> Tensor:
-    """``(B, P, 3)`` centre of mass ``elapsed (P,)`` seconds after lift-off of flights
-    ``flight (P,)``."""
-    gravity = torch.tensor(GRAVITY, dtype=u.lift_off_com.dtype)
-    tau = elapsed[None, :, None].to(gravity.dtype)
-    return (
-        u.lift_off_com[:, flight] + u.lift_off_velocity[:, flight] * tau + 0.5 * gravity * tau * tau
-    )
-
-
-def _ballistic_flight(problem: Problem, u: Unknowns, q: Tensor) -> tuple[Tensor, Tensor]:
-    """Root positions at flight samples from the parabola and the angles, and each
-    parabola's gap to the stance centre of mass at lift-off and touchdown."""
+def _ballistic_flight(problem: Problem, q: Tensor) -> tuple[Tensor, Tensor]:
+    """Root positions at flight samples from the parabola through the stance centres of
+    mass at lift-off and touchdown, and the angles; and the lift-off velocities
+    ``(B, F, 3)``."""
     F = problem.flights
     if F == 0:
-        return q, q.new_zeros((q.shape[0], 0, 2, 3))
+        return q, q.new_zeros((q.shape[0], 0, 3))
     window = problem.flight_window.to(q.dtype)
-    ends = torch.stack((problem.lift_off, problem.touchdown), dim=1).flatten()  # (2F,)
-    which = torch.arange(F).repeat_interleave(2)
-    elapsed = (window - window[:, :1]).flatten()
-    stance_com = center_of_mass(problem.body, q[:, ends])
-    gap = (stance_com - parabola(u, which, elapsed)).reshape(q.shape[0], F, 2, 3)
+    duration = (window[:, 1] - window[:, 0])[None, :, None]
+    gravity = torch.tensor(GRAVITY, dtype=q.dtype)
+    lift_off = center_of_mass(problem.body, q[:, problem.lift_off])  # (B, F, 3)
+    touchdown = center_of_mass(problem.body, q[:, problem.touchdown])
+    velocity = (touchdown - lift_off) / duration - 0.5 * gravity * duration
     samples = torch.nonzero(problem.flight_phase >= 0).flatten()
     if samples.numel() == 0:
-        return q, gap
+        return q, velocity
     flight = problem.flight_phase[samples]
-    elapsed = problem.times[samples] - window[flight, 0]
+    tau = (problem.times[samples] - window[flight, 0]).to(q.dtype)[None, :, None]
+    com = lift_off[:, flight] + velocity[:, flight] * tau + 0.5 * gravity * tau * tau
     pose = q[:, samples]
     offset = center_of_mass(problem.body, pose) - pose[..., :3]
-    root = parabola(u, flight, elapsed) - offset
     q = q.clone()
-    q[:, samples, :3] = root
-    return q, gap
+    q[:, samples, :3] = com - offset
+    return q, velocity
 
 
 def ancestor_transforms(

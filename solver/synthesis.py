@@ -149,9 +149,14 @@ def sample_motion(problem: Problem, x: Tensor, fps: float) -> Motion:
     """The solved motion at ``fps``: splines and IK evaluated at the output frames."""
     total = float(problem.times[-1])
     count = round(total * fps) + 1
-    output = with_times(problem, np.linspace(0.0, total, count))
+    frames = np.linspace(0.0, total, count)
+    # Lift-off and touchdown are sampled too: the flights' parabolas start from them.
+    times, index = np.unique(
+        np.concatenate((frames, problem.flight_window.flatten().numpy())), return_inverse=True
+    )
+    output = with_times(problem, times)
     with torch.no_grad():
-        q = trajectory(output, x[None]).q[0]
+        q = trajectory(output, x[None]).q[0, torch.from_numpy(index[:count])]
     return Motion(skeleton=problem.skeleton, channels=q.numpy(), frame_time=total / (count - 1))
 
 

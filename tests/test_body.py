@@ -124,6 +124,10 @@ def test_split_reproduces_the_ground_wrench() -> None:
     f, t = reassemble(w, about)
     assert torch.allclose(f, force, atol=1e-9) and torch.allclose(t, torque, atol=1e-8)
     assert torch.allclose(w.cop[..., 1], torch.zeros(n, 2, dtype=torch.float64))
+    on_ground = centres.clone()
+    on_ground[..., 1] = 0.0
+    offset = w.force[..., 1, None] * (w.cop - on_ground)
+    assert torch.allclose(w.pressure_moment[down], offset[down], atol=1e-9)
 
 
 def test_symmetric_stance_shares_equally_and_friction_ratio() -> None:

@@ -88,7 +88,7 @@ def test_problem_layout(db: MotionDatabase, spec: JobSpec) -> None:
     assert (
         problem.num_unknowns
         == problem.initial.shape[0]
-        == 10 * problem.d + problem.n + 10 * 3 + 10 * 2 + 6 * problem.flights
+        == 10 * problem.d + problem.n + 10 * 3 + 10 * 2
     )
     assert problem.flights == 1
     assert bool(problem.flight.any()) and bool(problem.down.all(-1).any())
@@ -102,15 +102,16 @@ def test_problem_layout(db: MotionDatabase, spec: JobSpec) -> None:
 def test_flight_is_ballistic_and_starts_at_the_stance_motion(
     db: MotionDatabase, spec: JobSpec
 ) -> None:
-    """In flight the centre of mass is on the parabola of the lift-off unknowns (second
-    differences equal gravity exactly), and the initial guess's parabola meets the stance
-    centre of mass at lift-off and touchdown."""
+    """In flight the centre of mass is on the parabola through the stance centres of mass
+    at lift-off and touchdown: the second differences there equal gravity exactly."""
     problem = build_problem(db, spec)
-    motion = trajectory(problem, problem.initial[None])
-    assert float(motion.flight_gap.abs().max()) < 1e-12
+    generator = torch.Generator().manual_seed(0)
+    x = problem.initial + 0.05 * torch.randn(
+        problem.num_unknowns, generator=generator, dtype=torch.float64
+    )
+    motion = trajectory(problem, x[None])
     com = center_of_mass(problem.body, motion.q[0])
     inner = torch.nonzero(problem.flight).flatten()
-    inner = inner[(inner > 0) & (inner < problem.samples - 1)]
     acceleration = (problem.d2 @ com)[inner]
     gravity = torch.tensor(GRAVITY, dtype=torch.float64).expand_as(acceleration)
     assert torch.allclose(acceleration, gravity, atol=1e-9)
