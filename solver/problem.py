@@ -62,8 +62,11 @@ SIDES = ("left", "right")
 # Seconds over which a leg's IK correction fades after lift-off and before touchdown, so
 # that leg angles do not jump where IK hands over to the PCA space.
 BLEND_TIME = 0.1
-# Stance knees stay 3 degrees from straight, with 1 mm of smoothing (solver.ik.ReachLimit).
-REACH_LIMIT = ReachLimit(min_flexion=math.radians(3.0), softness=1e-3)
+# Stance knees stay 10 degrees from straight (the captured jumps, walks and runs never
+# straighten them further: 12-19 degrees at the least), with 1 mm of smoothing; near
+# straight the knee angle is so sensitive to the hip-ankle distance (1/sin) that it
+# makes the root unknowns some 10^4 times stiffer than the rest (solver.ik.ReachLimit).
+REACH_LIMIT = ReachLimit(min_flexion=math.radians(10.0), softness=1e-3)
 
 
 def blend_layout(times: np.ndarray, down: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
