@@ -4,7 +4,7 @@ VENV ?= .venv
 BIN := $(VENV)/bin
 export LOWDIM_MOCAP_DIR ?= $(abspath ../shared/mocap)
 
-.PHONY: venv test lint format bench-io bench-optimizer bench-dynamics clean
+.PHONY: venv test lint format bench-io bench-optimizer bench-dynamics bench-synthesis clean
 
 $(BIN)/lowdim: pyproject.toml
 	test -x $(BIN)/python || $(PYTHON) -m venv $(VENV)
@@ -39,6 +39,9 @@ bench-optimizer: venv
 
 bench-dynamics: venv
 	$(BIN)/python -m bench.dynamics
+
+bench-synthesis: venv
+	$(BIN)/python -m bench.synthesis
 
 clean:
 	rm -rf $(VENV) .pytest_cache .mypy_cache .ruff_cache

@@ -3,9 +3,10 @@
 User constraints: start and end poses, projected into the space (``A(0)`` and ``A(T)``
 equal the projections of the poses, the root at their positions), contacts (met
 exactly by IK; what IK cannot reach is an inequality), the peak height of the centre of
-mass in flight. Physics: in flight the root's residual torque about the centre of mass vanishes
-(angular momentum is conserved); in stance (second stage only) the ground
-force of each foot after the Ko-Badler split pushes, stays in the friction cone, and
+mass in flight, the centre of mass's velocity continuous at lift-off and touchdown (its
+position is, by construction). Physics: in flight the root's residual torque about the
+centre of mass vanishes (angular momentum is conserved); in stance (second stage only) the
+ground force of each foot after the Ko-Badler split pushes, stays in the friction cone, and
 has its centre of pressure inside the foot. Forces are scaled by body weight, torques by
 body weight x 1 m, lengths are metres.
 """
@@ -57,6 +58,13 @@ def pose_constraints(problem: Problem, x: Tensor, motion: Trajectory) -> tuple[T
         + ["end_root"] * 3
     )
     return torch.cat(parts, dim=-1), names
+
+
+def continuity_constraints(motion: Trajectory) -> tuple[Tensor, list[str]]:
+    """The stance centre of mass moves at its flight parabola's velocity at lift-off and
+    touchdown (m/s): no impulse there."""
+    gap = motion.velocity_gap.flatten(1)
+    return gap, ["flight_velocity"] * gap.shape[1]
 
 
 def flight_constraints(
@@ -170,6 +178,7 @@ def constraints(
     (flight momentum, ground forces), as the paper's Section 4.3 found best."""
     eq_parts = [
         pose_constraints(problem, x, motion),
+        continuity_constraints(motion),
         height_constraint(problem, dynamics),
     ]
     ineq_parts = [reach_constraints(motion)]

@@ -16,9 +16,10 @@ As in the paper, the root spline ``p(t)`` only counts in stance: in flight the c
 mass follows a ballistic parabola and the root follows from that centre of mass and the
 angles, so linear momentum changes by gravity alone by construction. The parabola is the
 one through the stance motion's centre of mass at lift-off and at touchdown (which fixes
-the lift-off velocity), so the motion is continuous without unknowns or constraints of its
-own; a lift-off velocity that the stance motion does not lead into shows up as
-acceleration at the boundary samples, which the objective penalizes.
+the lift-off velocity), so the motion's position is continuous by construction; its
+velocity is continuous where the constraints say so (the stance centre of mass moves at
+the parabola's velocity at lift-off and touchdown, :mod:`solver.constraints`): a jump
+has no impulse at lift-off.
 
 The samples divide every phase evenly at about ``sample_fps``, so that lift-off and
 touchdown fall on samples; a sample on a phase boundary is in contact with every foot that
@@ -477,7 +478,9 @@ class Trajectory:
 
     coefficients: ``(B, S, d)``; q, qd, qdd: ``(B, S, C)`` channels and their finite
     differences; reach_violation: ``(B, S, 2)`` metres where IK could not reach;
-    lift_off_velocity: ``(B, F, 3)`` of the centre of mass, each flight's.
+    lift_off_velocity: ``(B, F, 3)`` of the centre of mass, each flight's;
+    velocity_gap: ``(B, F, 2, 3)`` m/s, the stance centre of mass's velocity (one-sided
+    differences over stance samples) less the parabola's, at lift-off and touchdown.
     """
 
     coefficients: Tensor
@@ -486,6 +489,7 @@ class Trajectory:
     qdd: Tensor
     reach_violation: Tensor
     lift_off_velocity: Tensor
+    velocity_gap: Tensor
 
 
 def finite_differences(problem: Problem, x: Tensor) -> tuple[Tensor, Tensor]:
@@ -528,35 +532,68 @@ def trajectory(problem: Problem, x: Tensor) -> Trajectory:
     q = q.index_copy(-1, torch.arange(3), M @ u.root)
     swivel = M @ u.swivel  # (B, S, 2)
     q, violation = _legs_by_ik(problem, q, swivel)
-    q, velocity = _ballistic_flight(problem, q)
+    q, velocity, gap = _ballistic_flight(problem, q)
     qd, qdd = finite_differences(problem, q)
-    return Trajectory(A, q, qd, qdd, violation, velocity)
+    return Trajectory(A, q, qd, qdd, violation, velocity, gap)
 
 
-def _ballistic_flight(problem: Problem, q: Tensor) -> tuple[Tensor, Tensor]:
+def stance_stencils(times: np.ndarray, lift_off: np.ndarray, touchdown: np.ndarray) -> np.ndarray:
+    """``(F, 2, 3)`` sample indices of the one-sided three-point velocity stencils over
+    the stance samples before each lift-off (ending at it) and after each touchdown
+    (starting at it)."""
+    S = len(times)
+    before = np.clip(lift_off[:, None] + np.arange(-2, 1)[None, :], 0, S - 1)
+    after = np.clip(touchdown[:, None] + np.arange(0, 3)[None, :], 0, S - 1)
+    return np.stack((before, after), axis=1)
+
+
+def _stance_velocity(problem: Problem, com: Tensor, stencil: Tensor, at: Tensor) -> Tensor:
+    """``(B, F, 3)`` velocities from centres of mass ``com (B, F, 3, 3)`` at the stencil's
+    samples ``stencil (F, 3)``, differentiated at the samples ``at (F,)``."""
+    rows = []
+    times = problem.times.numpy()
+    for f in range(stencil.shape[0]):
+        points = times[stencil[f].numpy()]
+        rows.append(difference_weights(points, float(times[int(at[f])]), 1))
+    weights = torch.tensor(np.array(rows), dtype=com.dtype)  # (F, 3)
+    return (weights[None, :, :, None] * com).sum(-2)
+
+
+def _ballistic_flight(problem: Problem, q: Tensor) -> tuple[Tensor, Tensor, Tensor]:
     """Root positions at flight samples from the parabola through the stance centres of
-    mass at lift-off and touchdown, and the angles; and the lift-off velocities
-    ``(B, F, 3)``."""
-    F = problem.flights
+    mass at lift-off and touchdown, and the angles; the lift-off velocities
+    ``(B, F, 3)``; the stance velocities less the parabola's ``(B, F, 2, 3)``."""
+    F, B = problem.flights, q.shape[0]
     if F == 0:
-        return q, q.new_zeros((q.shape[0], 0, 3))
+        return q, q.new_zeros((B, 0, 3)), q.new_zeros((B, 0, 2, 3))
     window = problem.flight_window.to(q.dtype)
     duration = (window[:, 1] - window[:, 0])[None, :, None]
     gravity = torch.tensor(GRAVITY, dtype=q.dtype)
-    lift_off = center_of_mass(problem.body, q[:, problem.lift_off])  # (B, F, 3)
-    touchdown = center_of_mass(problem.body, q[:, problem.touchdown])
+    stencils = torch.from_numpy(
+        stance_stencils(problem.times.numpy(), problem.lift_off.numpy(), problem.touchdown.numpy())
+    )  # (F, 2, 3)
+    com = center_of_mass(problem.body, q[:, stencils.flatten()]).reshape(B, F, 2, 3, 3)
+    lift_off, touchdown = com[:, :, 0, 2], com[:, :, 1, 0]
     velocity = (touchdown - lift_off) / duration - 0.5 * gravity * duration
+    landing = velocity + gravity * duration
+    gap = torch.stack(
+        (
+            _stance_velocity(problem, com[:, :, 0], stencils[:, 0], problem.lift_off) - velocity,
+            _stance_velocity(problem, com[:, :, 1], stencils[:, 1], problem.touchdown) - landing,
+        ),
+        dim=2,
+    )
     samples = torch.nonzero(problem.flight_phase >= 0).flatten()
     if samples.numel() == 0:
-        return q, velocity
+        return q, velocity, gap
     flight = problem.flight_phase[samples]
     tau = (problem.times[samples] - window[flight, 0]).to(q.dtype)[None, :, None]
-    com = lift_off[:, flight] + velocity[:, flight] * tau + 0.5 * gravity * tau * tau
+    path = lift_off[:, flight] + velocity[:, flight] * tau + 0.5 * gravity * tau * tau
     pose = q[:, samples]
     offset = center_of_mass(problem.body, pose) - pose[..., :3]
     q = q.clone()
-    q[:, samples, :3] = com - offset
-    return q, velocity
+    q[:, samples, :3] = path - offset
+    return q, velocity, gap
 
 
 def ancestor_transforms(

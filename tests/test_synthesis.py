@@ -115,6 +115,10 @@ def test_flight_is_ballistic_and_starts_at_the_stance_motion(
     acceleration = (problem.d2 @ com)[inner]
     gravity = torch.tensor(GRAVITY, dtype=torch.float64).expand_as(acceleration)
     assert torch.allclose(acceleration, gravity, atol=1e-9)
+    # the velocity gap is what one-sided stance differences and the parabola disagree by
+    initial = trajectory(problem, problem.initial[None])
+    assert initial.velocity_gap.shape == (1, 1, 2, 3)
+    assert float(initial.velocity_gap.abs().max()) > 0.1  # the guess does not push off
     # the samples on either side of the flight are the stance samples at lift-off/touchdown
     assert not bool(problem.flight[problem.lift_off].any())
     assert not bool(problem.flight[problem.touchdown].any())

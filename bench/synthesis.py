@@ -1,0 +1,157 @@
+"""Motion synthesis on a 2-second forward jump in a 7-D space, measured.
+
+Run as ``python -m bench.synthesis`` (``make bench-synthesis``). Prints what it measured
+and writes ``bench/results/synthesis.json``:
+
+1. the cost of one evaluation of the problem (unknowns -> trajectory with IK -> inverse
+   dynamics -> objective and constraints) and of its gradient, split by step (best of
+   several runs), which is what every optimizer iteration pays about once;
+2. one solve, both stages, each under ``LOWDIM_BENCH_STAGE_SECONDS`` (default 120) of
+   wall time: status, iterations, objective, largest violation and its constraint
+   family per stage, and then ``lowdim check``'s metrics of the output motion.
+
+The jump: CMU 13_11 (subject 13's forward jump, a cgspeed-daz BVH) sketched by
+``spec-from-clip`` with a basis of the other forward jumps of the subject (13_13, 13_39,
+13_40) at d = 7, and its first stance shortened so that the whole motion lasts 2 s.
+Times are wall-clock on this machine and vary with its load.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import platform
+import time
+from collections.abc import Callable
+from dataclasses import asdict
+from pathlib import Path
+
+import torch
+
+from schemas.spec import BasisChoice, JobSpec
+from solver.body import build_body
+from solver.check import check_motion
+from solver.constraints import constraints
+from solver.database import MotionDatabase
+from solver.objective import evaluate_dynamics, objective_terms
+from solver.problem import build_problem, trajectory
+from solver.sketch import spec_from_clip
+from solver.synthesis import synthesize
+
+RESULTS = Path(__file__).parent / "results"
+CLIP, BASIS, DIMS, DURATION = "13_11", ["13_13", "13_39", "13_40"], 7, 2.0
+REPEATS = 5
+
+
+def jump_spec(db: MotionDatabase, stage_seconds: float) -> JobSpec:
+    """The 2-second jump (module doc)."""
+    made = spec_from_clip(db.load(CLIP), db.get(CLIP), BasisChoice(clips=BASIS, dims=DIMS), CLIP)
+    phases = list(made.phases)
+    rest = sum(float(p.duration or 0.0) for p in phases[1:])
+    first = phases[0].model_copy(update={"duration": max(DURATION - rest, 0.2)})
+    return made.model_copy(
+        update={
+            "name": "forward jump, 2 s, 7-D",
+            "phases": [first, *phases[1:]],
+            "solver": made.solver.model_copy(update={"time_limit_s": stage_seconds}),
+        }
+    )
+
+
+def best_of(fn: Callable[[], object]) -> float:
+    times = []
+    for _ in range(REPEATS):
+        start = time.perf_counter()
+        fn()
+        times.append(time.perf_counter() - start)
+    return min(times)
+
+
+def evaluation_profile(db: MotionDatabase, spec: JobSpec) -> dict[str, float]:
+    """Seconds per step of one evaluation, and of one evaluation with its gradient."""
+    problem = build_problem(db, spec)
+    x = problem.initial[None].clone()
+    with torch.no_grad():
+        motion = trajectory(problem, x)
+        dynamics = evaluate_dynamics(problem, motion)
+
+        def run_objective() -> None:
+            objective_terms(problem, motion, dynamics)
+            constraints(problem, x, motion, dynamics, 2)
+
+        steps = {
+            "trajectory_and_ik_s": best_of(lambda: trajectory(problem, x)),
+            "inverse_dynamics_s": best_of(lambda: evaluate_dynamics(problem, motion)),
+            "objective_and_constraints_s": best_of(run_objective),
+        }
+
+    def with_gradient() -> None:
+        point = x.clone().requires_grad_(True)
+        m = trajectory(problem, point)
+        d = evaluate_dynamics(problem, m)
+        terms = objective_terms(problem, m, d)
+        c = constraints(problem, point, m, d, 2)
+        (terms.total.sum() + c.eq.sum() + c.ineq.sum()).backward()
+
+    steps["evaluation_with_gradient_s"] = best_of(with_gradient)
+    steps["unknowns"] = float(problem.num_unknowns)
+    steps["samples"] = float(problem.samples)
+    return steps
+
+
+def main() -> None:
+    torch.set_num_threads(1)
+    mocap = os.environ.get("LOWDIM_MOCAP_DIR")
+    if not mocap:
+        raise SystemExit("set LOWDIM_MOCAP_DIR to the motion-capture folder")
+    stage_seconds = float(os.environ.get("LOWDIM_BENCH_STAGE_SECONDS", "120"))
+    db = MotionDatabase(Path(mocap), cache_dir=os.environ.get("LOWDIM_CACHE_DIR"))
+    spec = jump_spec(db, stage_seconds)
+    profile = evaluation_profile(db, spec)
+    print(f"{spec.name}: {int(profile['unknowns'])} unknowns, {int(profile['samples'])} samples")
+    for key, value in profile.items():
+        if key.endswith("_s"):
+            print(f"  {key[:-2]:32s} {value * 1000:8.1f} ms")
+    started = time.perf_counter()
+    result = synthesize([spec], db)[0]
+    wall = time.perf_counter() - started
+    record = db.get(spec.character.clip)
+    body = build_body(result.motion.skeleton, record.convention, spec.character.mass_kg)
+    check = check_motion(result.motion, spec, body, db=db)
+    stages = [asdict(s) for s in result.stages]
+    for s in result.stages:
+        worst = max(s.worst_families.items(), key=lambda kv: kv[1], default=("-", 0.0))
+        print(
+            f"stage {s.stage}: {s.status:11s} {s.iterations:5d} iterations "
+            f"{s.wall_time:7.1f} s  objective {s.objective:9.4g}  "
+            f"max violation {s.max_violation:.2e} ({worst[0]})"
+        )
+    print(f"total {wall:.1f} s, converged: {result.converged}")
+    rows = [
+        {"metric": r.metric, "value": r.value, "limit": r.limit, "unit": r.unit}
+        for r in check.rows()
+    ]
+    for row in rows:
+        print(
+            f"  {row['metric']:28s} {row['value']:10.4g}  (limit {row['limit']:.4g} {row['unit']})"
+        )
+    print(f"check passed: {check.passed}")
+    RESULTS.mkdir(exist_ok=True)
+    out = {
+        "machine": {"platform": platform.platform(), "cpus": os.cpu_count(), "torch_threads": 1},
+        "spec": spec.name,
+        "stage_time_limit_s": stage_seconds,
+        "evaluation": profile,
+        "stages": stages,
+        "total_wall_s": wall,
+        "converged": result.converged,
+        "objective_terms": result.terms,
+        "check": {"passed": check.passed, "rows": rows, "failures": list(check.failures)},
+    }
+    path = RESULTS / "synthesis.json"
+    path.write_text(json.dumps(out, indent=2) + "\n", encoding="utf-8")
+    print(f"wrote {path}")
+
+
+if __name__ == "__main__":
+    main()
