@@ -171,6 +171,12 @@ def reach_constraints(motion: Trajectory) -> tuple[Tensor, list[str]]:
     return flat, ["contact_reach"] * flat.shape[1]
 
 
+def knee_constraints(motion: Trajectory) -> tuple[Tensor, list[str]]:
+    """Joint-angle limit of the stance knees (radians beyond the limit <= 0)."""
+    flat = motion.knee_excess.flatten(1)
+    return flat, ["knee_limit"] * flat.shape[1]
+
+
 def constraints(
     problem: Problem, x: Tensor, motion: Trajectory, dynamics: InverseDynamicsResult, stage: int
 ) -> Constraints:
@@ -181,7 +187,7 @@ def constraints(
         continuity_constraints(motion),
         height_constraint(problem, dynamics),
     ]
-    ineq_parts = [reach_constraints(motion)]
+    ineq_parts = [reach_constraints(motion), knee_constraints(motion)]
     if stage == 2:
         eq_parts.append(flight_constraints(problem, dynamics))
         ineq_parts.append(ground_constraints(problem, dynamics))

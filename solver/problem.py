@@ -48,12 +48,14 @@ from solver.ik import (
     LegChain,
     ReachLimit,
     estimate_hinge_axis,
+    knee_angle,
     leg_chain,
     leg_swivel,
     snap_axis,
     solve_leg,
 )
 from solver.kinematics import forward_kinematics, local_rotations
+from solver.motion import Motion
 from solver.pca import Basis, build_basis
 from solver.rotation import axis_rotation, euler_alternative, matrix_to_euler
 from solver.skeleton import Skeleton
@@ -63,6 +65,8 @@ SIDES = ("left", "right")
 # Seconds over which a leg's IK correction fades after lift-off and before touchdown, so
 # that leg angles do not jump where IK hands over to the PCA space.
 BLEND_TIME = 0.1
+# Radians of knee flexion allowed beyond the deepest of the basis clips.
+KNEE_MARGIN = math.radians(10.0)
 # Stance knees stay 10 degrees from straight (the captured jumps, walks and runs never
 # straighten them further: 12-19 degrees at the least), with 1 mm of smoothing; near
 # straight the knee angle is so sensitive to the hip-ankle distance (1/sin) that it
@@ -129,6 +133,7 @@ class Problem:
     end: Tensor
     initial: Tensor
     fixed_mean: bool
+    knee_limit: tuple[float, float]
 
     @property
     def samples(self) -> int:
@@ -466,7 +471,21 @@ def build_problem(db: MotionDatabase, spec: JobSpec) -> Problem:
         end=float_tensor(end),
         initial=float_tensor(initial),
         fixed_mean=spec.solver.fixed_mean,
+        knee_limit=tuple(knee_limit(leg, skeleton, motions) for leg in legs),  # type: ignore[arg-type]
     )
+
+
+def knee_limit(leg: LegChain, skeleton: Skeleton, motions: list[Motion]) -> float:
+    """The knee's flexion limit, radians: the deepest flexion of the basis clips (as the
+    IK angle of their hip-ankle distances) plus :data:`KNEE_MARGIN`. Without one the
+    solver folds the legs past any human knee to crouch the pelvis to the floor."""
+    deepest = -math.inf
+    for motion in motions:
+        fk = forward_kinematics(skeleton, motion.channels_tensor())
+        distance = (fk.position[:, leg.ankle] - fk.position[:, leg.hip]).norm(dim=-1)
+        theta, _ = knee_angle(leg, distance)
+        deepest = max(deepest, float(theta.max()))
+    return deepest + KNEE_MARGIN
 
 
 # -- the motion of an unknown vector --------------------------------------------------
@@ -478,6 +497,8 @@ class Trajectory:
 
     coefficients: ``(B, S, d)``; q, qd, qdd: ``(B, S, C)`` channels and their finite
     differences; reach_violation: ``(B, S, 2)`` metres where IK could not reach;
+    knee_excess: ``(B, S, 2)`` radians of IK knee flexion beyond the knee limit in stance
+    (negative: within it; 0 where the foot is up);
     lift_off_velocity: ``(B, F, 3)`` of the centre of mass, each flight's;
     velocity_gap: ``(B, F, 2, 3)`` m/s, the stance centre of mass's velocity (one-sided
     differences over stance samples) less the parabola's, at lift-off and touchdown.
@@ -488,6 +509,7 @@ class Trajectory:
     qd: Tensor
     qdd: Tensor
     reach_violation: Tensor
+    knee_excess: Tensor
     lift_off_velocity: Tensor
     velocity_gap: Tensor
 
@@ -531,10 +553,10 @@ def trajectory(problem: Problem, x: Tensor) -> Trajectory:
         q = q.index_copy(-1, torch.tensor(basis.held_index), held)
     q = q.index_copy(-1, torch.arange(3), M @ u.root)
     swivel = M @ u.swivel  # (B, S, 2)
-    q, violation = _legs_by_ik(problem, q, swivel)
+    q, violation, excess = _legs_by_ik(problem, q, swivel)
     q, velocity, gap = _ballistic_flight(problem, q)
     qd, qdd = finite_differences(problem, q)
-    return Trajectory(A, q, qd, qdd, violation, velocity, gap)
+    return Trajectory(A, q, qd, qdd, violation, excess, velocity, gap)
 
 
 def stance_stencils(times: np.ndarray, lift_off: np.ndarray, touchdown: np.ndarray) -> np.ndarray:
@@ -637,16 +659,17 @@ def _hinge_channels(
     return torch.stack([sign * flexion if a == channel else zero for a in order], dim=-1)
 
 
-def _legs_by_ik(problem: Problem, q: Tensor, swivel: Tensor) -> tuple[Tensor, Tensor]:
+def _legs_by_ik(problem: Problem, q: Tensor, swivel: Tensor) -> tuple[Tensor, Tensor, Tensor]:
     """Leg angles by IK where the foot is down (Section 4.2), and the IK correction of the
     nearest stance fading out in the air (:data:`BLEND_TIME`)."""
     skeleton = problem.skeleton
     hips = ancestor_transforms(skeleton, q, [leg.hip for leg in problem.legs])
-    violations = []
+    violations, excesses = [], []
     for side, (leg, foot) in enumerate(zip(problem.legs, problem.feet, strict=True)):
         down = problem.down[:, side]
         if not bool(down.any()):
             violations.append(torch.zeros(q.shape[:2], dtype=q.dtype))
+            excesses.append(torch.zeros(q.shape[:2], dtype=q.dtype))
             continue
         R_foot = axis_rotation("Y", problem.facing[:, side]).to(q.dtype)  # (S, 3, 3)
         centre = torch.tensor(foot.centre, dtype=q.dtype)
@@ -676,4 +699,6 @@ def _legs_by_ik(problem: Problem, q: Tensor, swivel: Tensor) -> tuple[Tensor, Te
                 down[None, :], solution.reach_violation, torch.zeros_like(solution.reach_violation)
             )
         )
-    return q, torch.stack(violations, dim=-1)
+        excess = solution.flexion - problem.knee_limit[side]
+        excesses.append(torch.where(down[None, :], excess, torch.zeros_like(excess)))
+    return q, torch.stack(violations, dim=-1), torch.stack(excesses, dim=-1)

@@ -183,3 +183,29 @@ def test_synth_command_writes_the_best_motion_and_its_report(
     assert summary["metres_per_unit"] == pytest.approx(0.01)
     motion = parse_bvh(out.read_bytes(), length_unit=0.01)
     assert motion.num_frames == round(sum(p.duration for p in quick.phases) * 30.0) + 1
+
+
+def test_stance_knees_have_a_limit_from_the_basis(db: MotionDatabase, spec: JobSpec) -> None:
+    """The knee limit is the basis clips' deepest flexion plus a margin; its constraint
+    reads the IK flexion in stance and nothing in the air."""
+    from solver.constraints import constraints
+    from solver.ik import knee_angle
+    from solver.objective import evaluate_dynamics
+    from solver.problem import KNEE_MARGIN
+
+    problem = build_problem(db, spec)
+    for side, leg in enumerate(problem.legs):
+        deepest = -math.inf
+        for clip in problem.basis.clips:
+            motion = db.load(clip)
+            fk = forward_kinematics(problem.skeleton, motion.channels_tensor())
+            d = (fk.position[:, leg.ankle] - fk.position[:, leg.hip]).norm(dim=-1)
+            deepest = max(deepest, float(knee_angle(leg, d)[0].max()))
+        assert problem.knee_limit[side] == pytest.approx(deepest + KNEE_MARGIN)
+        assert math.radians(60) < problem.knee_limit[side] < math.radians(175)
+    motion = trajectory(problem, problem.initial[None])
+    assert bool((motion.knee_excess[0][~problem.down] == 0).all())
+    cons = constraints(
+        problem, problem.initial[None], motion, evaluate_dynamics(problem, motion), 1
+    )
+    assert cons.ineq_families.count("knee_limit") == 2 * problem.samples
