@@ -251,6 +251,11 @@ def _report_table(model: CheckReportModel) -> str:
     return "\n".join(lines)
 
 
+def _finite_or_none(row: dict[str, object]) -> dict[str, object]:
+    """JSON has no NaN: a metric with no frames to measure is null."""
+    return {k: None if isinstance(v, float) and not math.isfinite(v) else v for k, v in row.items()}
+
+
 def synth_command(
     spec_path: Annotated[Path, typer.Argument(help="Job spec (JSON).", metavar="SPEC.json")],
     output: Annotated[Path, typer.Option("-o", "--output", help="BVH file to write.")],
@@ -283,13 +288,31 @@ def synth_command(
     except (BVHError, ValueError) as exc:
         raise fail(str(exc), BAD_INPUT) from None
     write_bvh(result.motion, output)
+    record = db.get(spec.character.clip)
+    body = build_body(result.motion.skeleton, record.convention, spec.character.mass_kg)
+    check = check_motion(result.motion, spec, body, db=db)
     summary = {
         "spec": spec.name,
         "converged": result.converged,
         "metres_per_unit": result.motion.skeleton.length_unit,
         "body_mass_kg": spec.character.mass_kg,
+        "body": {
+            "model": "de Leva 1996",
+            "convention": record.convention,
+            "segments": {
+                result.motion.skeleton.names[j]: round(float(m), 4)
+                for j, m in enumerate(body.mass)
+                if m > 0
+            },
+        },
         "stages": [asdict(s) for s in result.stages],
         "objective_terms": result.terms,
+        "validity": {
+            "passed": check.passed,
+            "failures": list(check.failures),
+            "metrics": [_finite_or_none(asdict(row)) for row in check.rows()],
+        },
+        "series": result.series.to_json(),
     }
     if report is not None:
         report.write_text(json.dumps(summary, indent=2) + "\n", encoding="utf-8")

@@ -55,6 +55,7 @@ class SynthesisResult:
     stages: tuple[StageReport, ...]
     terms: dict[str, float]
     unknowns: Tensor
+    series: MotionSeries
 
     @property
     def converged(self) -> bool:
@@ -160,6 +161,91 @@ def sample_motion(problem: Problem, x: Tensor, fps: float) -> Motion:
     return Motion(skeleton=problem.skeleton, channels=q.numpy(), frame_time=total / (count - 1))
 
 
+@dataclass(frozen=True)
+class MotionSeries:
+    """Time series of a solved motion on its sample grid, SI units, world frame.
+
+    times: ``(S,)`` s; com: ``(S, 3)`` m; joint_torques: per joint with mass below it,
+    ``(S, 3)`` N m about the joint; foot_forces, cops: ``(S, 2, 3)`` N and m, the ground
+    on the left and right foot after the Ko-Badler split (zero force and the support
+    centre where a foot is up); down: ``(S, 2)``; flight_residual: ``(S, 6)`` the root's
+    residual force and torque about the centre of mass where no foot is down (N, N m).
+    """
+
+    times: np.ndarray
+    com: np.ndarray
+    joint_torques: dict[str, np.ndarray]
+    foot_forces: np.ndarray
+    cops: np.ndarray
+    down: np.ndarray
+    flight_residual: np.ndarray
+
+    def to_json(self) -> dict[str, object]:
+        """Nested lists, rounded to 1e-6."""
+
+        def rounded(a: np.ndarray) -> object:
+            return np.round(a, 6).tolist()
+
+        return {
+            "times_s": rounded(self.times),
+            "com_m": rounded(self.com),
+            "joint_torques_nm": {k: rounded(v) for k, v in self.joint_torques.items()},
+            "foot_forces_n": rounded(self.foot_forces),
+            "cop_m": rounded(self.cops),
+            "feet_down": self.down.tolist(),
+            "flight_residual_n_nm": rounded(self.flight_residual),
+        }
+
+
+def motion_series(problem: Problem, x: Tensor) -> MotionSeries:
+    """The series of unknowns ``x (N,)`` on the problem's samples (:class:`MotionSeries`)."""
+    from solver.dynamics import dynamics_layout, momentum
+    from solver.ground import split_ground_wrench
+
+    with torch.no_grad():
+        motion = trajectory(problem, x[None])
+        dynamics = evaluate_dynamics(problem, motion)
+        k = dynamics.kinematics
+        com = momentum(problem.body, k).com
+        rows = [k.joints.index(f.joint) for f in problem.feet]
+        centres = torch.stack(
+            [
+                k.origin[..., row, :]
+                + (k.rotation[..., row, :, :] @ torch.tensor(foot.centre)[:, None])[..., 0]
+                for foot, row in zip(problem.feet, rows, strict=True)
+            ],
+            dim=-2,
+        )
+        split = split_ground_wrench(
+            dynamics.root_force,
+            dynamics.root_torque,
+            k.origin[..., 0, :],
+            com,
+            centres,
+            problem.down[None],
+        )
+        about_com = dynamics.root_torque - torch.linalg.cross(
+            com - k.origin[..., 0, :], dynamics.root_force, dim=-1
+        )
+        flight = problem.flight[None, :, None]
+        residual = torch.where(
+            flight,
+            torch.cat((dynamics.root_force, about_com), -1),
+            torch.zeros((), dtype=about_com.dtype),
+        )
+    names = problem.skeleton.names
+    joints = list(dynamics_layout(problem.body).joints)[1:]
+    return MotionSeries(
+        times=problem.times.numpy(),
+        com=com[0].numpy(),
+        joint_torques={names[j]: dynamics.joint_torque[0, :, j].numpy() for j in joints},
+        foot_forces=split.force[0].numpy(),
+        cops=split.cop[0].numpy(),
+        down=problem.down.numpy(),
+        flight_residual=residual[0].numpy(),
+    )
+
+
 def synthesize(
     specs: list[JobSpec],
     db: MotionDatabase,
@@ -199,6 +285,7 @@ def synthesize(
                     "total": float(terms.total[0]),
                 },
                 unknowns=x[0],
+                series=motion_series(problem, x[0]),
             )
         )
     return results

@@ -183,6 +183,36 @@ def test_synth_command_writes_the_best_motion_and_its_report(
     assert summary["metres_per_unit"] == pytest.approx(0.01)
     motion = parse_bvh(out.read_bytes(), length_unit=0.01)
     assert motion.num_frames == round(sum(p.duration for p in quick.phases) * 30.0) + 1
+    series = summary["series"]
+    samples = len(series["times_s"])
+    assert len(series["com_m"]) == len(series["foot_forces_n"]) == samples
+    assert all(len(v) == samples for v in series["joint_torques_nm"].values())
+    assert summary["validity"]["metrics"] and isinstance(summary["validity"]["passed"], bool)
+    assert summary["body"]["model"] == "de Leva 1996"
+    assert sum(summary["body"]["segments"].values()) == pytest.approx(quick.character.mass_kg)
+
+
+def test_series_split_the_stance_wrench_and_leave_flight_to_the_residual(
+    db: MotionDatabase, spec: JobSpec
+) -> None:
+    """Identities: in stance the feet's forces add up to the root's residual force; in
+    flight the feet carry nothing and the residual is reported instead."""
+    from solver.objective import evaluate_dynamics
+    from solver.synthesis import motion_series
+
+    problem = build_problem(db, spec)
+    series = motion_series(problem, problem.initial)
+    root_force = evaluate_dynamics(problem, trajectory(problem, problem.initial[None])).root_force
+    stance = problem.down.any(-1).numpy()
+    np.testing.assert_allclose(
+        series.foot_forces.sum(-2)[stance], root_force[0].detach().numpy()[stance], atol=1e-8
+    )
+    assert np.all(series.foot_forces[~stance] == 0)
+    np.testing.assert_allclose(
+        series.flight_residual[~stance, :3], root_force[0].detach().numpy()[~stance], atol=1e-8
+    )
+    assert np.all(series.flight_residual[stance] == 0)
+    assert set(series.joint_torques) >= {problem.skeleton.names[leg.knee] for leg in problem.legs}
 
 
 def test_stance_knees_have_a_limit_from_the_basis(db: MotionDatabase, spec: JobSpec) -> None:
