@@ -4,7 +4,12 @@ A motion is sampled on a uniform grid of ``S`` times over its phases. Its unknow
 job, are the B-spline control points of
 
 * the PCA coefficients ``A(t)`` (``K x d``), with ``Q(t) = Qm + B A(t)`` (Equation 1),
-* the mean pose ``Qm`` (``n``; held at the basis mean when the spec asks),
+* the mean pose ``Qm`` inside the space (``d``: ``Qm = P Q_pose + B m``, held at the
+  basis mean when the spec asks), where ``P = I - B B^T`` and ``Q_pose`` the average of
+  the start and end poses: the mean's part outside the space reaches no objective term
+  but the small torque one and drifts (52 degrees off the start and end poses in a long
+  solve), and this choice meets the start and end poses in the full space as well as one
+  mean can,
 * the root position ``p(t)`` (``K x 3``),
 * the knee swivel of each leg ``P(t)`` (``K x 2``, Section 4.2).
 
@@ -134,6 +139,7 @@ class Problem:
     initial: Tensor
     fixed_mean: bool
     knee_limit: tuple[float, float]
+    mean_outside: Tensor
 
     @property
     def samples(self) -> int:
@@ -160,7 +166,7 @@ class Problem:
         K = self.control_points
         return {
             "coefficients": K * self.d,
-            "mean": 0 if self.fixed_mean else self.n,
+            "mean": 0 if self.fixed_mean else self.d,
             "root": K * 3,
             "swivel": K * 2,
         }
@@ -201,7 +207,8 @@ def split_unknowns(problem: Problem, x: Tensor) -> Unknowns:
     mean = (
         torch.tensor(problem.basis.mean, dtype=x.dtype).expand(B, -1)
         if problem.fixed_mean
-        else parts["mean"]
+        else problem.mean_outside.to(x.dtype)
+        + parts["mean"] @ torch.tensor(problem.basis.B, dtype=x.dtype).T
     )
     return Unknowns(
         coefficients=parts["coefficients"].reshape(B, K, problem.d),
@@ -316,7 +323,7 @@ def _initial_guess(
     swivel = spline.fit(times, (1 - w) * swivels[0] + w * swivels[1])
     parts = [coefficients.ravel()]
     if not fixed_mean:
-        parts.append(basis.mean)
+        parts.append(basis.mean @ basis.B)
     parts += [root.ravel(), swivel.ravel()]
     return np.concatenate(parts)
 
@@ -472,7 +479,17 @@ def build_problem(db: MotionDatabase, spec: JobSpec) -> Problem:
         initial=float_tensor(initial),
         fixed_mean=spec.solver.fixed_mean,
         knee_limit=tuple(knee_limit(leg, skeleton, motions) for leg in legs),  # type: ignore[arg-type]
+        mean_outside=float_tensor(mean_outside(basis, start, end)),
     )
+
+
+def mean_outside(basis: Basis, start: np.ndarray, end: np.ndarray) -> np.ndarray:
+    """``(n,)`` the part of the mean pose outside the space: that of the average of the
+    start and end poses ``(C,)`` (module doc)."""
+    pose = np.asarray(0.5 * (start + end)[list(basis.channel_index)], dtype=np.float64)
+    B = np.asarray(basis.B, dtype=np.float64)
+    outside: np.ndarray = pose - B @ (B.T @ pose)
+    return outside
 
 
 def knee_limit(leg: LegChain, skeleton: Skeleton, motions: list[Motion]) -> float:

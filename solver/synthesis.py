@@ -4,7 +4,7 @@ The paper's Section 4 as a whole: build each job's low-dimensional problem
 (:mod:`solver.problem`), minimize Equation 5 (:mod:`solver.objective`) under the
 constraints of Section 4.3 (:mod:`solver.constraints`) with the batched optimizer, in
 two stages as the paper found best: first without the aggregate-force constraints,
-then with them, warm-started.
+then with them, started from stage 1's motion.
 """
 
 from __future__ import annotations
@@ -258,7 +258,6 @@ def synthesize(
         problem = build_problem(db, spec)
         x = problem.initial[None].clone()
         stages = []
-        warm: WarmStart | None = None
         limit = spec.solver.time_limit_s
         for stage in (1, 2) if spec.solver.two_stages else (2,):
             options = OptimizerOptions(
@@ -268,8 +267,11 @@ def synthesize(
                 tolerance_stationarity=spec.solver.optimality_tolerance,
                 scale_constraints=False,
             )
-            result, report = solve_stage(problem, x, stage, options, callback, warm)
-            x, warm = result.x.detach().clone(), result.warm_start()
+            # Stage 2 starts cold: stage 1's penalty, put on the new physics constraints
+            # at once, made it diverge (declared infeasible in 31 s on a 3.5 s jump, where
+            # a cold start reached 9.3e-4).
+            result, report = solve_stage(problem, x, stage, options, callback)
+            x = result.x.detach().clone()
             stages.append(report)
         with torch.no_grad():
             _, _, terms, _ = _Evaluator(problem, 2).evaluate(x)

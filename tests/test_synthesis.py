@@ -88,7 +88,7 @@ def test_problem_layout(db: MotionDatabase, spec: JobSpec) -> None:
     assert (
         problem.num_unknowns
         == problem.initial.shape[0]
-        == 10 * problem.d + problem.n + 10 * 3 + 10 * 2
+        == 10 * problem.d + problem.d + 10 * 3 + 10 * 2
     )
     assert problem.flights == 1
     assert bool(problem.flight.any()) and bool(problem.down.all(-1).any())
@@ -239,3 +239,25 @@ def test_stance_knees_have_a_limit_from_the_basis(db: MotionDatabase, spec: JobS
         problem, problem.initial[None], motion, evaluate_dynamics(problem, motion), 1
     )
     assert cons.ineq_families.count("knee_limit") == 2 * problem.samples
+
+
+def test_the_mean_outside_the_space_comes_from_the_start_and_end_poses(
+    db: MotionDatabase, spec: JobSpec
+) -> None:
+    """``Qm = P Q_pose + B m``: outside the space the mean is the average pose's, so the
+    reconstructed start and end poses differ from the spec's only by what one mean
+    cannot give both; inside, it is the unknown ``m``."""
+    from solver.problem import split_unknowns
+
+    problem = build_problem(db, spec)
+    B = torch.tensor(problem.basis.B)
+    index = list(problem.basis.channel_index)
+    average = 0.5 * (problem.start + problem.end)[index]
+    mean = split_unknowns(problem, problem.initial[None]).mean[0]
+    outside = mean - B @ (B.T @ mean)
+    assert torch.allclose(outside, average - B @ (B.T @ average), atol=1e-12)
+    assert torch.allclose(B.T @ mean, torch.tensor(problem.basis.mean) @ B, atol=1e-12)
+    start = mean + B @ (B.T @ (problem.start[index] - mean))
+    half_gap = 0.5 * (problem.start - problem.end)[index]
+    expected = half_gap - B @ (B.T @ half_gap)
+    assert torch.allclose(problem.start[index] - start, expected, atol=1e-10)
