@@ -3,8 +3,9 @@
 ``G = wT GT + wA GA + wP GP`` with, integrated over the samples (trapezoid rule),
 
 * ``GT = integral sum_j |tau_j|^2 dt`` (Equation 6), joint torques (not the root's
-  residual) in units of body weight x 1 m, so that the weights mean the same for any
-  body;
+  residual) with the ground's reaction on the feet in stance (the Ko-Badler split of the
+  root's residual wrench, as the dynamics issue has it), in units of body weight x 1 m,
+  so that the weights mean the same for any body;
 * ``GA = integral (|p''|^2 + sum_i q_i''^2) dt`` (Equation 7), root acceleration in
   units of g, angular accelerations in units of g / 1 m;
 * ``GP = integral sum_i A_i^2 / lambda_i dt`` (Equation 8), the PCA prior.
@@ -17,7 +18,14 @@ from dataclasses import dataclass
 import torch
 from torch import Tensor
 
-from solver.dynamics import GRAVITY, InverseDynamicsResult, dynamics_layout, inverse_dynamics
+from solver.dynamics import (
+    GRAVITY,
+    InverseDynamicsResult,
+    dynamics_layout,
+    inverse_dynamics,
+    momentum,
+)
+from solver.ground import FootWrenches, split_ground_wrench
 from solver.problem import Problem, Trajectory
 
 G = float(-GRAVITY[1])
@@ -38,14 +46,64 @@ def evaluate_dynamics(problem: Problem, motion: Trajectory) -> InverseDynamicsRe
     return inverse_dynamics(problem.body, motion.q, motion.qd, motion.qdd)
 
 
+def stance_wrenches(problem: Problem, dynamics: InverseDynamicsResult) -> FootWrenches:
+    """The ground's action on each foot at every sample ``(B, S, 2, ...)``: the root's
+    residual wrench split between the feet down (Ko and Badler), nothing where both are
+    up."""
+    k = dynamics.kinematics
+    centres = []
+    for foot in problem.feet:
+        row = k.joints.index(foot.joint)
+        local = torch.tensor(foot.centre, dtype=k.origin.dtype)
+        centres.append(
+            k.origin[..., row, :] + (k.rotation[..., row, :, :] @ local[:, None])[..., 0]
+        )
+    centre = torch.stack(centres, dim=-2)
+    return split_ground_wrench(
+        dynamics.root_force,
+        dynamics.root_torque,
+        k.origin[..., 0, :],
+        momentum(problem.body, k).com,
+        centre,
+        problem.down.expand(centre.shape[:-1]),
+    )
+
+
+def actuated_torques(
+    problem: Problem, dynamics: InverseDynamicsResult, wrenches: FootWrenches
+) -> Tensor:
+    """Joint torques ``(B, S, L, 3)`` N m of the layout's joints but the root, about their
+    origins, with the ground's reaction on the feet: a joint whose subtree holds foot
+    ``i`` needs ``(cop_i - o_j) x F_i + m_i e_y`` less (inverse dynamics is linear in
+    the applied forces)."""
+    k = dynamics.kinematics
+    skeleton = problem.skeleton
+    joints = list(dynamics_layout(problem.body).joints)[1:]
+    holds = torch.zeros((len(joints), 2), dtype=k.origin.dtype)
+    for side, foot in enumerate(problem.feet):
+        j = foot.joint
+        while j > 0:
+            if j in joints:
+                holds[joints.index(j), side] = 1.0
+            j = skeleton.parents[j]
+    origin = k.origin[..., [k.joints.index(j) for j in joints], :]  # (B, S, L, 3)
+    arm = wrenches.cop[..., None, :, :] - origin[..., :, None, :]  # (B, S, L, 2, 3)
+    force = wrenches.force[..., None, :, :].expand_as(arm)
+    free = torch.zeros_like(wrenches.force)
+    free[..., 1] = wrenches.moment
+    moment = torch.linalg.cross(arm, force, dim=-1) + free[..., None, :, :]
+    applied = (holds[:, :, None] * moment).sum(-2)
+    actuated: Tensor = dynamics.joint_torque[..., joints, :] - applied
+    return actuated
+
+
 def objective_terms(
     problem: Problem, motion: Trajectory, dynamics: InverseDynamicsResult
 ) -> ObjectiveTerms:
     """Equations 5-8 for a batch of trajectories."""
     dt = problem.quadrature.to(motion.q.dtype)  # (S,) seconds per sample
     weight_metre = problem.body.total_mass * G
-    rows = list(dynamics_layout(problem.body).joints)[1:]
-    torque = dynamics.joint_torque[..., rows, :] / weight_metre
+    torque = actuated_torques(problem, dynamics, stance_wrenches(problem, dynamics)) / weight_metre
     GT = ((torque * torque).sum((-1, -2)) * dt).sum(-1)
     rotation = torch.tensor(problem.skeleton.is_rotation_channel)
     acc = motion.qdd / G

@@ -261,3 +261,53 @@ def test_the_mean_outside_the_space_comes_from_the_start_and_end_poses(
     half_gap = 0.5 * (problem.start - problem.end)[index]
     expected = half_gap - B @ (B.T @ half_gap)
     assert torch.allclose(problem.start[index] - start, expected, atol=1e-10)
+
+
+def test_objective_torques_carry_the_ground_reaction_as_check_does(
+    db: MotionDatabase, spec: JobSpec
+) -> None:
+    """The torques of Equation 6 equal ``lowdim check``'s independent computation (ground
+    reaction on the feet after the Ko-Badler split), and in stance they differ from the
+    torques of a body hanging from its root."""
+    from solver.check import torques_with_ground
+    from solver.dynamics import dynamics_layout
+    from solver.objective import actuated_torques, evaluate_dynamics, stance_wrenches
+
+    problem = build_problem(db, spec)
+    motion = trajectory(problem, problem.initial[None])
+    dynamics = evaluate_dynamics(problem, motion)
+    wrenches = stance_wrenches(problem, dynamics)
+    ours = actuated_torques(problem, dynamics, wrenches)[0]
+    joints = tuple(dynamics_layout(problem.body).joints)[1:]
+    single = type(dynamics)(
+        root_force=dynamics.root_force[0],
+        root_torque=dynamics.root_torque[0],
+        joint_force=dynamics.joint_force[0],
+        joint_torque=dynamics.joint_torque[0],
+        kinematics=type(dynamics.kinematics)(
+            joints=dynamics.kinematics.joints,
+            **{
+                f: getattr(dynamics.kinematics, f)[0]
+                for f in (
+                    "rotation",
+                    "origin",
+                    "velocity",
+                    "acceleration",
+                    "omega",
+                    "alpha",
+                    "com",
+                    "com_velocity",
+                    "com_acceleration",
+                )
+            },
+        ),
+    )
+    single_wrenches = type(wrenches)(
+        **{f: getattr(wrenches, f)[0] for f in wrenches.__dataclass_fields__}
+    )
+    theirs = torques_with_ground(problem.body, single, single_wrenches, joints)
+    assert torch.allclose(ours, theirs, atol=1e-8)
+    stance = problem.down.any(-1)
+    hanging = dynamics.joint_torque[0][:, list(joints)]
+    assert float((ours[stance] - hanging[stance]).abs().max()) > 10.0
+    assert torch.allclose(ours[~stance], hanging[~stance], atol=1e-9)
