@@ -19,8 +19,7 @@ import torch
 from torch import Tensor
 
 from solver.dynamics import InverseDynamicsResult, momentum
-from solver.ground import split_ground_wrench
-from solver.objective import G
+from solver.objective import G, stance_wrenches, support_centres
 from solver.problem import Problem, Trajectory, split_unknowns
 
 SOFTMAX_SHARPNESS = 200.0  # 1/m: the soft maximum of COM height is within ~5 mm of the max
@@ -104,21 +103,8 @@ def ground_constraints(
     k = dynamics.kinematics
     stance = problem.down.any(-1)
     rows = [k.joints.index(f.joint) for f in problem.feet]
-    centres = []
-    for foot, row in zip(problem.feet, rows, strict=True):
-        local = torch.tensor(foot.centre, dtype=k.origin.dtype)
-        centres.append(
-            k.origin[..., row, :] + (k.rotation[..., row, :, :] @ local[:, None])[..., 0]
-        )
-    centre = torch.stack(centres, dim=-2)
-    split = split_ground_wrench(
-        dynamics.root_force,
-        dynamics.root_torque,
-        k.origin[..., 0, :],
-        momentum(problem.body, k).com,
-        centre,
-        problem.down.expand(centre.shape[:-1]),
-    )
+    centre = support_centres(problem, k)
+    split = stance_wrenches(problem, dynamics, centre)
     weight = problem.body.total_mass * G
     fy = split.force[..., 1] / weight
     ft2 = (split.force[..., [0, 2]] / weight).pow(2).sum(-1)

@@ -21,6 +21,7 @@ from torch import Tensor
 from solver.dynamics import (
     GRAVITY,
     InverseDynamicsResult,
+    Kinematics,
     dynamics_layout,
     inverse_dynamics,
     momentum,
@@ -46,11 +47,8 @@ def evaluate_dynamics(problem: Problem, motion: Trajectory) -> InverseDynamicsRe
     return inverse_dynamics(problem.body, motion.q, motion.qd, motion.qdd)
 
 
-def stance_wrenches(problem: Problem, dynamics: InverseDynamicsResult) -> FootWrenches:
-    """The ground's action on each foot at every sample ``(B, S, 2, ...)``: the root's
-    residual wrench split between the feet down (Ko and Badler), nothing where both are
-    up."""
-    k = dynamics.kinematics
+def support_centres(problem: Problem, k: Kinematics) -> Tensor:
+    """World support centres ``(B, S, 2, 3)`` of the left and right foot."""
     centres = []
     for foot in problem.feet:
         row = k.joints.index(foot.joint)
@@ -58,7 +56,18 @@ def stance_wrenches(problem: Problem, dynamics: InverseDynamicsResult) -> FootWr
         centres.append(
             k.origin[..., row, :] + (k.rotation[..., row, :, :] @ local[:, None])[..., 0]
         )
-    centre = torch.stack(centres, dim=-2)
+    return torch.stack(centres, dim=-2)
+
+
+def stance_wrenches(
+    problem: Problem, dynamics: InverseDynamicsResult, centre: Tensor | None = None
+) -> FootWrenches:
+    """The ground's action on each foot at every sample ``(B, S, 2, ...)``: the root's
+    residual wrench split between the feet down (Ko and Badler), nothing where both are
+    up; ``centre``: the feet's support centres when already known."""
+    k = dynamics.kinematics
+    if centre is None:
+        centre = support_centres(problem, k)
     return split_ground_wrench(
         dynamics.root_force,
         dynamics.root_torque,

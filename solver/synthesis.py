@@ -22,7 +22,7 @@ from solver.constraints import Constraints, constraints
 from solver.database import MotionDatabase
 from solver.dynamics import InverseDynamicsResult
 from solver.motion import Motion
-from solver.objective import ObjectiveTerms, evaluate_dynamics, objective_terms
+from solver.objective import ObjectiveTerms, evaluate_dynamics, objective_terms, stance_wrenches
 from solver.optimizer import MinimizeResult, OptimizerOptions, Progress, WarmStart, minimize
 from solver.problem import (
     Problem,
@@ -200,30 +200,13 @@ class MotionSeries:
 def motion_series(problem: Problem, x: Tensor) -> MotionSeries:
     """The series of unknowns ``x (N,)`` on the problem's samples (:class:`MotionSeries`)."""
     from solver.dynamics import dynamics_layout, momentum
-    from solver.ground import split_ground_wrench
 
     with torch.no_grad():
         motion = trajectory(problem, x[None])
         dynamics = evaluate_dynamics(problem, motion)
         k = dynamics.kinematics
         com = momentum(problem.body, k).com
-        rows = [k.joints.index(f.joint) for f in problem.feet]
-        centres = torch.stack(
-            [
-                k.origin[..., row, :]
-                + (k.rotation[..., row, :, :] @ torch.tensor(foot.centre)[:, None])[..., 0]
-                for foot, row in zip(problem.feet, rows, strict=True)
-            ],
-            dim=-2,
-        )
-        split = split_ground_wrench(
-            dynamics.root_force,
-            dynamics.root_torque,
-            k.origin[..., 0, :],
-            com,
-            centres,
-            problem.down[None],
-        )
+        split = stance_wrenches(problem, dynamics)
         about_com = dynamics.root_torque - torch.linalg.cross(
             com - k.origin[..., 0, :], dynamics.root_force, dim=-1
         )
