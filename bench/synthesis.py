@@ -33,7 +33,7 @@ from solver.body import build_body
 from solver.check import check_motion
 from solver.constraints import constraints
 from solver.database import MotionDatabase
-from solver.objective import evaluate_dynamics, objective_terms
+from solver.objective import evaluate_dynamics, objective_terms, stance_ground
 from solver.problem import build_problem, trajectory
 from solver.sketch import spec_from_clip
 from solver.synthesis import synthesize
@@ -76,8 +76,9 @@ def evaluation_profile(db: MotionDatabase, spec: JobSpec) -> dict[str, float]:
         dynamics = evaluate_dynamics(problem, motion)
 
         def run_objective() -> None:
-            objective_terms(problem, motion, dynamics)
-            constraints(problem, x, motion, dynamics, 2)
+            ground = stance_ground(problem, dynamics)
+            objective_terms(problem, motion, dynamics, ground)
+            constraints(problem, x, motion, dynamics, 2, ground)
 
         steps = {
             "trajectory_and_ik_s": best_of(lambda: trajectory(problem, x)),
@@ -89,8 +90,9 @@ def evaluation_profile(db: MotionDatabase, spec: JobSpec) -> dict[str, float]:
         point = x.clone().requires_grad_(True)
         m = trajectory(problem, point)
         d = evaluate_dynamics(problem, m)
-        terms = objective_terms(problem, m, d)
-        c = constraints(problem, point, m, d, 2)
+        ground = stance_ground(problem, d)
+        terms = objective_terms(problem, m, d, ground)
+        c = constraints(problem, point, m, d, 2, ground)
         (terms.total.sum() + c.eq.sum() + c.ineq.sum()).backward()
 
     steps["evaluation_with_gradient_s"] = best_of(with_gradient)

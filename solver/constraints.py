@@ -19,7 +19,7 @@ import torch
 from torch import Tensor
 
 from solver.dynamics import InverseDynamicsResult, momentum
-from solver.objective import G, stance_wrenches, support_centres
+from solver.objective import G, StanceGround, stance_ground
 from solver.problem import Problem, Trajectory, split_unknowns
 
 SOFTMAX_SHARPNESS = 200.0  # 1/m: the soft maximum of COM height is within ~5 mm of the max
@@ -96,15 +96,14 @@ def height_constraint(
 
 
 def ground_constraints(
-    problem: Problem, dynamics: InverseDynamicsResult
+    problem: Problem, dynamics: InverseDynamicsResult, ground: StanceGround
 ) -> tuple[Tensor, list[str]]:
     """Per stance sample and foot: pushing, friction cone, COP inside the support
     polygon (4 edges); feet in the air get inactive values (-1)."""
     k = dynamics.kinematics
     stance = problem.down.any(-1)
     rows = [k.joints.index(f.joint) for f in problem.feet]
-    centre = support_centres(problem, k)
-    split = stance_wrenches(problem, dynamics, centre)
+    centre, split = ground.centre, ground.wrenches
     weight = problem.body.total_mass * G
     fy = split.force[..., 1] / weight
     ft2 = (split.force[..., [0, 2]] / weight).pow(2).sum(-1)
@@ -164,10 +163,16 @@ def knee_constraints(motion: Trajectory) -> tuple[Tensor, list[str]]:
 
 
 def constraints(
-    problem: Problem, x: Tensor, motion: Trajectory, dynamics: InverseDynamicsResult, stage: int
+    problem: Problem,
+    x: Tensor,
+    motion: Trajectory,
+    dynamics: InverseDynamicsResult,
+    stage: int,
+    ground: StanceGround | None = None,
 ) -> Constraints:
     """All constraints of a stage: 1 without, 2 with the aggregate-force constraints
-    (flight momentum, ground forces), as the paper's Section 4.3 found best."""
+    (flight momentum, ground forces), as the paper's Section 4.3 found best (``ground``:
+    :func:`solver.objective.stance_ground` of the motions, when already computed)."""
     eq_parts = [
         pose_constraints(problem, x, motion),
         continuity_constraints(motion),
@@ -176,7 +181,8 @@ def constraints(
     ineq_parts = [reach_constraints(motion), knee_constraints(motion)]
     if stage == 2:
         eq_parts.append(flight_constraints(problem, dynamics))
-        ineq_parts.append(ground_constraints(problem, dynamics))
+        ground = stance_ground(problem, dynamics) if ground is None else ground
+        ineq_parts.append(ground_constraints(problem, dynamics, ground))
     return Constraints(
         eq=torch.cat([v for v, _ in eq_parts], -1),
         ineq=torch.cat([v for v, _ in ineq_parts], -1),

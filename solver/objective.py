@@ -21,7 +21,6 @@ from torch import Tensor
 from solver.dynamics import (
     GRAVITY,
     InverseDynamicsResult,
-    Kinematics,
     dynamics_layout,
     inverse_dynamics,
     momentum,
@@ -47,8 +46,20 @@ def evaluate_dynamics(problem: Problem, motion: Trajectory) -> InverseDynamicsRe
     return inverse_dynamics(problem.body, motion.q, motion.qd, motion.qdd)
 
 
-def support_centres(problem: Problem, k: Kinematics) -> Tensor:
-    """World support centres ``(B, S, 2, 3)`` of the left and right foot."""
+@dataclass(frozen=True)
+class StanceGround:
+    """The feet's world support centres ``(B, S, 2, 3)`` and the ground's action on each
+    foot at every sample (``(B, S, 2, ...)``, :class:`solver.ground.FootWrenches`): the
+    root's residual wrench split between the feet down (Ko and Badler), nothing where
+    both are up. The objective, the constraints and the report share one."""
+
+    centre: Tensor
+    wrenches: FootWrenches
+
+
+def stance_ground(problem: Problem, dynamics: InverseDynamicsResult) -> StanceGround:
+    """:class:`StanceGround` of a batch of motions."""
+    k = dynamics.kinematics
     centres = []
     for foot in problem.feet:
         row = k.joints.index(foot.joint)
@@ -56,19 +67,8 @@ def support_centres(problem: Problem, k: Kinematics) -> Tensor:
         centres.append(
             k.origin[..., row, :] + (k.rotation[..., row, :, :] @ local[:, None])[..., 0]
         )
-    return torch.stack(centres, dim=-2)
-
-
-def stance_wrenches(
-    problem: Problem, dynamics: InverseDynamicsResult, centre: Tensor | None = None
-) -> FootWrenches:
-    """The ground's action on each foot at every sample ``(B, S, 2, ...)``: the root's
-    residual wrench split between the feet down (Ko and Badler), nothing where both are
-    up; ``centre``: the feet's support centres when already known."""
-    k = dynamics.kinematics
-    if centre is None:
-        centre = support_centres(problem, k)
-    return split_ground_wrench(
+    centre = torch.stack(centres, dim=-2)
+    wrenches = split_ground_wrench(
         dynamics.root_force,
         dynamics.root_torque,
         k.origin[..., 0, :],
@@ -76,6 +76,7 @@ def stance_wrenches(
         centre,
         problem.down.expand(centre.shape[:-1]),
     )
+    return StanceGround(centre, wrenches)
 
 
 def actuated_torques(
@@ -107,12 +108,18 @@ def actuated_torques(
 
 
 def objective_terms(
-    problem: Problem, motion: Trajectory, dynamics: InverseDynamicsResult
+    problem: Problem,
+    motion: Trajectory,
+    dynamics: InverseDynamicsResult,
+    ground: StanceGround | None = None,
 ) -> ObjectiveTerms:
-    """Equations 5-8 for a batch of trajectories."""
+    """Equations 5-8 for a batch of trajectories (``ground``: :func:`stance_ground` of
+    them, when already computed)."""
     dt = problem.quadrature.to(motion.q.dtype)  # (S,) seconds per sample
     weight_metre = problem.body.total_mass * G
-    torque = actuated_torques(problem, dynamics, stance_wrenches(problem, dynamics)) / weight_metre
+    if ground is None:
+        ground = stance_ground(problem, dynamics)
+    torque = actuated_torques(problem, dynamics, ground.wrenches) / weight_metre
     GT = ((torque * torque).sum((-1, -2)) * dt).sum(-1)
     rotation = torch.tensor(problem.skeleton.is_rotation_channel)
     acc = motion.qdd / G

@@ -240,10 +240,10 @@ class MinimizeResult:
     multipliers_ineq: Tensor
     stationarity: Tensor
     penalty: Tensor
+    objective_scale: Tensor
     evaluations: int
     wall_time: float
     history: tuple[tuple[OuterIterate, ...], ...] | None = None
-    objective_scale: Tensor | None = None
 
     @property
     def converged(self) -> Tensor:
@@ -252,10 +252,9 @@ class MinimizeResult:
 
     def warm_start(self) -> WarmStart:
         """Multipliers and penalty to start a related solve from (:class:`WarmStart`)."""
-        scale = (
-            torch.ones_like(self.penalty) if self.objective_scale is None else self.objective_scale
+        return WarmStart(
+            self.multipliers_eq, self.multipliers_ineq, self.penalty / self.objective_scale
         )
-        return WarmStart(self.multipliers_eq, self.multipliers_ineq, self.penalty / scale)
 
 
 @dataclass(frozen=True)

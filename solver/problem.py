@@ -104,13 +104,18 @@ class Problem:
     on ``times``; down: ``(S, 2)`` bool, feet in contact per sample; flight: ``(S,)``
     bool, no foot down; flight_phase: ``(S,)`` the flight (``0..F-1``) each flight
     sample is in, -1 elsewhere; flight_window: ``(F, 2)`` seconds of lift-off and
-    touchdown; lift_off, touchdown: ``(F,)`` their samples; spline: ``(S, K)``
+    touchdown; lift_off, touchdown: ``(F,)`` their samples; velocity_stencil,
+    velocity_weights: ``(F, 2, 3)`` the stance samples of the one-sided velocity
+    differences ending at each lift-off and starting at each touchdown, and their
+    weights; spline: ``(S, K)``
     evaluation matrix; targets: ``(S, 2, 3)`` world support centres of the feet (where a
     foot is up: those of its nearest stance sample); facing: ``(S, 2)`` radians;
     blend_index, blend_weight: ``(S, 2)`` each sample's nearest stance sample of each
     foot and the weight of that stance's IK correction there (1 in stance, fading over
     :data:`BLEND_TIME` in the air); start, end: ``(C,)`` channels of the start and end
-    poses (metres, radians); initial: ``(N,)`` the initial guess.
+    poses (metres, radians); initial: ``(N,)`` the initial guess; knee_limit: radians of
+    each knee's largest stance flexion; mean_outside: ``(n,)`` the mean pose outside the
+    space (module doc).
     """
 
     spec: JobSpec
@@ -129,6 +134,8 @@ class Problem:
     flight_window: Tensor
     lift_off: Tensor
     touchdown: Tensor
+    velocity_stencil: Tensor
+    velocity_weights: Tensor
     spline: Tensor
     targets: Tensor
     facing: Tensor
@@ -388,6 +395,23 @@ def difference_matrices(times: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     return d1, d2
 
 
+def velocity_stencils(
+    times: np.ndarray, lift_off: np.ndarray, touchdown: np.ndarray
+) -> tuple[np.ndarray, np.ndarray]:
+    """``(F, 2, 3)`` sample indices of the one-sided three-point velocity stencils over
+    the stance samples before each lift-off (ending at it) and after each touchdown
+    (starting at it), and their weights."""
+    S = len(times)
+    before = np.clip(lift_off[:, None] + np.arange(-2, 1)[None, :], 0, S - 1)
+    after = np.clip(touchdown[:, None] + np.arange(0, 3)[None, :], 0, S - 1)
+    stencil = np.stack((before, after), axis=1)
+    ends = np.stack((lift_off, touchdown), axis=1)
+    weights = np.zeros(stencil.shape)
+    for f, side in np.ndindex(*ends.shape):
+        weights[f, side] = difference_weights(times[stencil[f, side]], times[ends[f, side]], 1)
+    return stencil, weights
+
+
 def trapezoid_weights(times: np.ndarray) -> np.ndarray:
     """``(S,)`` weights of the trapezoid rule on ``times``."""
     steps = np.diff(times)
@@ -409,6 +433,7 @@ def grid_fields(spec: JobSpec, times: np.ndarray, control_points: int) -> dict[s
     nearest = np.abs(times[None, None, :] - windows[:, :, None]).argmin(axis=-1)
     if windows.size and np.abs(times[nearest] - windows).max() > TIME_EPS:
         raise ValueError("the sample times must include every lift-off and touchdown")
+    stencil, weights = velocity_stencils(times, nearest[:, 0], nearest[:, 1])
     return {
         "times": float_tensor(times),
         "quadrature": float_tensor(trapezoid_weights(times)),
@@ -420,6 +445,8 @@ def grid_fields(spec: JobSpec, times: np.ndarray, control_points: int) -> dict[s
         "flight_window": float_tensor(windows),
         "lift_off": torch.tensor(nearest[:, 0]),
         "touchdown": torch.tensor(nearest[:, 1]),
+        "velocity_stencil": torch.tensor(stencil),
+        "velocity_weights": float_tensor(weights),
         "spline": float_tensor(spline.basis(times, 0)),
         "targets": float_tensor(targets),
         "facing": float_tensor(facing),
@@ -515,10 +542,9 @@ class Trajectory:
     coefficients: ``(B, S, d)``; q, qd, qdd: ``(B, S, C)`` channels and their finite
     differences; reach_violation: ``(B, S, 2)`` metres where IK could not reach;
     knee_excess: ``(B, S, 2)`` radians of IK knee flexion beyond the knee limit in stance
-    (negative: within it; 0 where the foot is up);
-    lift_off_velocity: ``(B, F, 3)`` of the centre of mass, each flight's;
-    velocity_gap: ``(B, F, 2, 3)`` m/s, the stance centre of mass's velocity (one-sided
-    differences over stance samples) less the parabola's, at lift-off and touchdown.
+    (negative: within it; 0 where the foot is up); velocity_gap: ``(B, F, 2, 3)`` m/s,
+    the stance centre of mass's velocity (one-sided differences over stance samples) less
+    the parabola's, at lift-off and touchdown.
     """
 
     coefficients: Tensor
@@ -527,7 +553,6 @@ class Trajectory:
     qdd: Tensor
     reach_violation: Tensor
     knee_excess: Tensor
-    lift_off_velocity: Tensor
     velocity_gap: Tensor
 
 
@@ -571,68 +596,41 @@ def trajectory(problem: Problem, x: Tensor) -> Trajectory:
     q = q.index_copy(-1, torch.arange(3), M @ u.root)
     swivel = M @ u.swivel  # (B, S, 2)
     q, violation, excess = _legs_by_ik(problem, q, swivel)
-    q, velocity, gap = _ballistic_flight(problem, q)
+    q, gap = _ballistic_flight(problem, q)
     qd, qdd = finite_differences(problem, q)
-    return Trajectory(A, q, qd, qdd, violation, excess, velocity, gap)
+    return Trajectory(A, q, qd, qdd, violation, excess, gap)
 
 
-def stance_stencils(times: np.ndarray, lift_off: np.ndarray, touchdown: np.ndarray) -> np.ndarray:
-    """``(F, 2, 3)`` sample indices of the one-sided three-point velocity stencils over
-    the stance samples before each lift-off (ending at it) and after each touchdown
-    (starting at it)."""
-    S = len(times)
-    before = np.clip(lift_off[:, None] + np.arange(-2, 1)[None, :], 0, S - 1)
-    after = np.clip(touchdown[:, None] + np.arange(0, 3)[None, :], 0, S - 1)
-    return np.stack((before, after), axis=1)
-
-
-def _stance_velocity(problem: Problem, com: Tensor, stencil: Tensor, at: Tensor) -> Tensor:
-    """``(B, F, 3)`` velocities from centres of mass ``com (B, F, 3, 3)`` at the stencil's
-    samples ``stencil (F, 3)``, differentiated at the samples ``at (F,)``."""
-    rows = []
-    times = problem.times.numpy()
-    for f in range(stencil.shape[0]):
-        points = times[stencil[f].numpy()]
-        rows.append(difference_weights(points, float(times[int(at[f])]), 1))
-    weights = torch.tensor(np.array(rows), dtype=com.dtype)  # (F, 3)
-    return (weights[None, :, :, None] * com).sum(-2)
-
-
-def _ballistic_flight(problem: Problem, q: Tensor) -> tuple[Tensor, Tensor, Tensor]:
+def _ballistic_flight(problem: Problem, q: Tensor) -> tuple[Tensor, Tensor]:
     """Root positions at flight samples from the parabola through the stance centres of
-    mass at lift-off and touchdown, and the angles; the lift-off velocities
-    ``(B, F, 3)``; the stance velocities less the parabola's ``(B, F, 2, 3)``."""
+    mass at lift-off and touchdown, and the angles; and the stance velocities less the
+    parabola's ``(B, F, 2, 3)``."""
     F, B = problem.flights, q.shape[0]
     if F == 0:
-        return q, q.new_zeros((B, 0, 3)), q.new_zeros((B, 0, 2, 3))
+        return q, q.new_zeros((B, 0, 2, 3))
     window = problem.flight_window.to(q.dtype)
     duration = (window[:, 1] - window[:, 0])[None, :, None]
     gravity = torch.tensor(GRAVITY, dtype=q.dtype)
-    stencils = torch.from_numpy(
-        stance_stencils(problem.times.numpy(), problem.lift_off.numpy(), problem.touchdown.numpy())
-    )  # (F, 2, 3)
-    com = center_of_mass(problem.body, q[:, stencils.flatten()]).reshape(B, F, 2, 3, 3)
-    lift_off, touchdown = com[:, :, 0, 2], com[:, :, 1, 0]
-    velocity = (touchdown - lift_off) / duration - 0.5 * gravity * duration
-    landing = velocity + gravity * duration
-    gap = torch.stack(
-        (
-            _stance_velocity(problem, com[:, :, 0], stencils[:, 0], problem.lift_off) - velocity,
-            _stance_velocity(problem, com[:, :, 1], stencils[:, 1], problem.touchdown) - landing,
-        ),
-        dim=2,
-    )
     samples = torch.nonzero(problem.flight_phase >= 0).flatten()
+    stencil = problem.velocity_stencil.flatten()  # (6F,)
+    # One pass of the kinematics for the stance stencils and the flight samples.
+    poses = q[:, torch.cat((stencil, samples))]
+    com = center_of_mass(problem.body, poses)
+    stance = com[:, : stencil.numel()].reshape(B, F, 2, 3, 3)
+    lift_off, touchdown = stance[:, :, 0, 2], stance[:, :, 1, 0]
+    velocity = (touchdown - lift_off) / duration - 0.5 * gravity * duration
+    parabola = torch.stack((velocity, velocity + gravity * duration), dim=2)  # (B, F, 2, 3)
+    weights = problem.velocity_weights.to(q.dtype)[None, :, :, :, None]
+    gap = (weights * stance).sum(-2) - parabola
     if samples.numel() == 0:
-        return q, velocity, gap
+        return q, gap
     flight = problem.flight_phase[samples]
     tau = (problem.times[samples] - window[flight, 0]).to(q.dtype)[None, :, None]
     path = lift_off[:, flight] + velocity[:, flight] * tau + 0.5 * gravity * tau * tau
-    pose = q[:, samples]
-    offset = center_of_mass(problem.body, pose) - pose[..., :3]
+    offset = com[:, stencil.numel() :] - poses[:, stencil.numel() :, :3]
     q = q.clone()
     q[:, samples, :3] = path - offset
-    return q, velocity, gap
+    return q, gap
 
 
 def ancestor_transforms(

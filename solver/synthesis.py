@@ -20,10 +20,16 @@ from torch import Tensor
 from schemas.spec import JobSpec
 from solver.constraints import Constraints, constraints
 from solver.database import MotionDatabase
-from solver.dynamics import InverseDynamicsResult
+from solver.dynamics import InverseDynamicsResult, dynamics_layout, momentum
 from solver.motion import Motion
-from solver.objective import ObjectiveTerms, evaluate_dynamics, objective_terms, stance_wrenches
-from solver.optimizer import MinimizeResult, OptimizerOptions, Progress, WarmStart, minimize
+from solver.objective import (
+    ObjectiveTerms,
+    actuated_torques,
+    evaluate_dynamics,
+    objective_terms,
+    stance_ground,
+)
+from solver.optimizer import MinimizeResult, OptimizerOptions, Progress, minimize
 from solver.problem import (
     Problem,
     Trajectory,
@@ -81,8 +87,9 @@ class _Evaluator:
         if key != self._key or self._value is None:
             motion = trajectory(self.problem, x)
             dynamics = evaluate_dynamics(self.problem, motion)
-            terms = objective_terms(self.problem, motion, dynamics)
-            cons = constraints(self.problem, x, motion, dynamics, self.stage)
+            ground = stance_ground(self.problem, dynamics)
+            terms = objective_terms(self.problem, motion, dynamics, ground)
+            cons = constraints(self.problem, x, motion, dynamics, self.stage, ground)
             self._key, self._value = key, (motion, dynamics, terms, cons)
         return self._value
 
@@ -114,11 +121,8 @@ def solve_stage(
     stage: int,
     options: OptimizerOptions,
     callback: Callable[[Progress], None] | None = None,
-    warm_start: WarmStart | None = None,
 ) -> tuple[MinimizeResult, StageReport]:
-    """Run one stage for a batch of unknowns ``x0 (B, N)`` of one problem structure; a
-    warm start carries the previous stage's multipliers and penalty (the constraints of
-    stage 1 come first in stage 2)."""
+    """Run one stage for a batch of unknowns ``x0 (B, N)`` of one problem structure."""
     evaluator = _Evaluator(problem, stage)
     started = time.perf_counter()
     result = minimize(
@@ -128,7 +132,6 @@ def solve_stage(
         ineq=evaluator.ineq,
         options=options,
         callback=callback,
-        warm_start=warm_start,
     )
     with torch.no_grad():
         cons = _Evaluator(problem, stage).evaluate(result.x)[3]
@@ -166,10 +169,11 @@ class MotionSeries:
     """Time series of a solved motion on its sample grid, SI units, world frame.
 
     times: ``(S,)`` s; com: ``(S, 3)`` m; joint_torques: per joint with mass below it,
-    ``(S, 3)`` N m about the joint; foot_forces, cops: ``(S, 2, 3)`` N and m, the ground
-    on the left and right foot after the Ko-Badler split (zero force and the support
-    centre where a foot is up); down: ``(S, 2)``; flight_residual: ``(S, 6)`` the root's
-    residual force and torque about the centre of mass where no foot is down (N, N m).
+    ``(S, 3)`` N m about the joint, with the ground's reaction on the feet (Equation 6's);
+    foot_forces, cops: ``(S, 2, 3)`` N and m, the ground on the left and right foot after
+    the Ko-Badler split (zero force and the support centre where a foot is up); down:
+    ``(S, 2)``; flight_residual: ``(S, 6)`` the root's residual force and torque about the
+    centre of mass where no foot is down (N, N m).
     """
 
     times: np.ndarray
@@ -199,14 +203,13 @@ class MotionSeries:
 
 def motion_series(problem: Problem, x: Tensor) -> MotionSeries:
     """The series of unknowns ``x (N,)`` on the problem's samples (:class:`MotionSeries`)."""
-    from solver.dynamics import dynamics_layout, momentum
-
     with torch.no_grad():
         motion = trajectory(problem, x[None])
         dynamics = evaluate_dynamics(problem, motion)
         k = dynamics.kinematics
         com = momentum(problem.body, k).com
-        split = stance_wrenches(problem, dynamics)
+        split = stance_ground(problem, dynamics).wrenches
+        torques = actuated_torques(problem, dynamics, split)[0]
         about_com = dynamics.root_torque - torch.linalg.cross(
             com - k.origin[..., 0, :], dynamics.root_force, dim=-1
         )
@@ -221,7 +224,7 @@ def motion_series(problem: Problem, x: Tensor) -> MotionSeries:
     return MotionSeries(
         times=problem.times.numpy(),
         com=com[0].numpy(),
-        joint_torques={names[j]: dynamics.joint_torque[0, :, j].numpy() for j in joints},
+        joint_torques={names[j]: torques[:, i].numpy() for i, j in enumerate(joints)},
         foot_forces=split.force[0].numpy(),
         cops=split.cop[0].numpy(),
         down=problem.down.numpy(),

@@ -271,12 +271,12 @@ def test_objective_torques_carry_the_ground_reaction_as_check_does(
     torques of a body hanging from its root."""
     from solver.check import torques_with_ground
     from solver.dynamics import dynamics_layout
-    from solver.objective import actuated_torques, evaluate_dynamics, stance_wrenches
+    from solver.objective import actuated_torques, evaluate_dynamics, stance_ground
 
     problem = build_problem(db, spec)
     motion = trajectory(problem, problem.initial[None])
     dynamics = evaluate_dynamics(problem, motion)
-    wrenches = stance_wrenches(problem, dynamics)
+    wrenches = stance_ground(problem, dynamics).wrenches
     ours = actuated_torques(problem, dynamics, wrenches)[0]
     joints = tuple(dynamics_layout(problem.body).joints)[1:]
     single = type(dynamics)(
