@@ -10,6 +10,7 @@ import typer
 
 from service.cli_basis import basis_app, pca_report
 from service.cli_body import body_app
+from service.cli_client import download, status, submit, watch
 from service.cli_common import (
     AsJson,
     MocapDir,
@@ -19,6 +20,7 @@ from service.cli_common import (
     resolve_clip,
     summary,
 )
+from service.cli_serve import keys_app, serve, worker
 from service.cli_synth import check_command, spec_from_clip_command, synth_command
 from service.config import get_settings
 
@@ -40,6 +42,13 @@ app.add_typer(body_app, name="body")
 app.command("spec-from-clip")(spec_from_clip_command)
 app.command("check")(check_command)
 app.command("synth")(synth_command)
+app.command("serve")(serve)
+app.command("worker")(worker)
+app.add_typer(keys_app, name="keys")
+app.command("submit")(submit)
+app.command("status")(status)
+app.command("watch")(watch)
+app.command("download")(download)
 
 
 @db_app.command("list")

@@ -5,7 +5,6 @@ from __future__ import annotations
 
 import json
 import math
-from dataclasses import asdict
 from pathlib import Path
 from typing import Annotated
 
@@ -15,14 +14,14 @@ from pydantic import ValidationError
 from schemas.report import CheckReportModel, CheckRowModel, TorquePeakModel
 from schemas.spec import BasisChoice, JobSpec
 from service.cli_common import AsJson, MocapDir, fail, open_database
+from service.reports import synthesis_report
 from solver.body import build_body
 from solver.bvh import BVHError, read_bvh, write_bvh
 from solver.check import CheckReport, check_motion
 from solver.database import ClipNotFoundError, MotionDatabase, load_corrected, make_record
 from solver.motion import Motion
-from solver.optimizer import Progress
 from solver.sketch import default_basis, spec_from_clip
-from solver.synthesis import synthesize
+from solver.synthesis import JobProgress, synthesize
 
 THRESHOLD_BROKEN = 1  # exit code of `lowdim check` when a metric is beyond its limit
 BAD_INPUT = 2  # ... when the files do not make a check (as click's usage errors)
@@ -251,11 +250,6 @@ def _report_table(model: CheckReportModel) -> str:
     return "\n".join(lines)
 
 
-def _finite_or_none(row: dict[str, object]) -> dict[str, object]:
-    """JSON has no NaN: a metric with no frames to measure is null."""
-    return {k: None if isinstance(v, float) and not math.isfinite(v) else v for k, v in row.items()}
-
-
 def synth_command(
     spec_path: Annotated[Path, typer.Argument(help="Job spec (JSON).", metavar="SPEC.json")],
     output: Annotated[Path, typer.Option("-o", "--output", help="BVH file to write.")],
@@ -274,11 +268,12 @@ def synth_command(
     db = open_database(mocap_dir, exit_code=2)
     seen = {"count": 0}
 
-    def progress(p: Progress) -> None:
+    def progress(update: JobProgress) -> None:
         seen["count"] += 1
+        p = update.progress
         if seen["count"] % 50 == 0:
             typer.echo(
-                f"outer {p.outer_iteration:3d} inner {p.inner_iteration:4d} "
+                f"stage {update.stage} outer {p.outer_iteration:3d} inner {p.inner_iteration:4d} "
                 f"objective {float(p.objective):12.5g} violation {float(p.max_violation):9.3g}",
                 err=True,
             )
@@ -288,32 +283,7 @@ def synth_command(
     except (BVHError, ValueError) as exc:
         raise fail(str(exc), BAD_INPUT) from None
     write_bvh(result.motion, output)
-    record = db.get(spec.character.clip)
-    body = build_body(result.motion.skeleton, record.convention, spec.character.mass_kg)
-    check = check_motion(result.motion, spec, body, db=db)
-    summary = {
-        "spec": spec.name,
-        "converged": result.converged,
-        "metres_per_unit": result.motion.skeleton.length_unit,
-        "body_mass_kg": spec.character.mass_kg,
-        "body": {
-            "model": "de Leva 1996",
-            "convention": record.convention,
-            "segments": {
-                result.motion.skeleton.names[j]: round(float(m), 4)
-                for j, m in enumerate(body.mass)
-                if m > 0
-            },
-        },
-        "stages": [asdict(s) for s in result.stages],
-        "objective_terms": result.terms,
-        "validity": {
-            "passed": check.passed,
-            "failures": list(check.failures),
-            "metrics": [_finite_or_none(asdict(row)) for row in check.rows()],
-        },
-        "series": result.series.to_json(),
-    }
+    summary = synthesis_report(result, db)
     if report is not None:
         report.write_text(json.dumps(summary, indent=2) + "\n", encoding="utf-8")
     for s in result.stages:

@@ -232,48 +232,102 @@ def motion_series(problem: Problem, x: Tensor) -> MotionSeries:
     )
 
 
+@dataclass(frozen=True)
+class JobProgress:
+    """One inner iteration of one job's solve: which job of the list, which stage (1 or
+    2, of ``stages``), and the optimizer's :class:`~solver.optimizer.Progress`."""
+
+    job: int
+    stage: int
+    stages: int
+    progress: Progress
+
+
+def synthesize_one(
+    spec: JobSpec,
+    db: MotionDatabase,
+    callback: Callable[[Progress, int], None] | None = None,
+    should_stop: Callable[[], bool] | None = None,
+) -> SynthesisResult:
+    """Solve one job: its problem, the two stages of Section 4.3, the motion at the
+    spec's output rate. ``callback(progress, stage)`` after every inner iteration;
+    ``should_stop()`` before every evaluation ends the solve ``cancelled``.
+
+    ``spec.solver.time_limit_s`` bounds the whole solve: stage 2 gets what stage 1 left
+    (at least one evaluation, so that it reports ``time_limit`` with its best iterate).
+    """
+    problem = build_problem(db, spec)
+    x = problem.initial[None].clone()
+    stages = []
+    deadline = time.perf_counter() + spec.solver.time_limit_s
+    for stage in (1, 2) if spec.solver.two_stages else (2,):
+        options = OptimizerOptions(
+            max_iterations=spec.solver.max_iterations,
+            time_limit=max(deadline - time.perf_counter(), 1e-3),
+            tolerance_feasibility=spec.solver.feasibility_tolerance,
+            tolerance_stationarity=spec.solver.optimality_tolerance,
+            scale_constraints=False,
+            should_stop=should_stop,
+        )
+        report_stage = None if callback is None else _stage_callback(callback, stage)
+        # Stage 2 starts cold: stage 1's penalty, put on the new physics constraints
+        # at once, made it diverge (declared infeasible in 31 s on a 3.5 s jump, where
+        # a cold start reached 9.3e-4).
+        result, report = solve_stage(problem, x, stage, options, report_stage)
+        x = result.x.detach().clone()
+        stages.append(report)
+        if report.status == "cancelled":
+            break
+    with torch.no_grad():
+        _, _, terms, _ = _Evaluator(problem, 2).evaluate(x)
+    return SynthesisResult(
+        spec=spec,
+        motion=sample_motion(problem, x[0], spec.output_fps),
+        stages=tuple(stages),
+        terms={
+            "torque": float(terms.torque[0]),
+            "acceleration": float(terms.acceleration[0]),
+            "prior": float(terms.prior[0]),
+            "total": float(terms.total[0]),
+        },
+        unknowns=x[0],
+        series=motion_series(problem, x[0]),
+    )
+
+
+def _stage_callback(
+    callback: Callable[[Progress, int], None], stage: int
+) -> Callable[[Progress], None]:
+    return lambda progress: callback(progress, stage)
+
+
 def synthesize(
     specs: list[JobSpec],
     db: MotionDatabase,
-    callback: Callable[[Progress], None] | None = None,
+    callback: Callable[[JobProgress], None] | None = None,
+    should_stop: Callable[[int], bool] | None = None,
 ) -> list[SynthesisResult]:
-    """Solve the jobs (each on its own structure for now; jobs of equal structure could
-    share a batch, which the optimizer supports)."""
+    """Solve the jobs, in order (each on its own structure for now; jobs of equal
+    structure could share one batched solve, which the optimizer supports).
+
+    ``callback`` gets a :class:`JobProgress` after every inner iteration of any job;
+    ``should_stop(job)`` cancels that job's solve. A spec the database cannot serve
+    raises ``ValueError`` (or :class:`~solver.bvh.BVHError`).
+    """
     results = []
-    for spec in specs:
-        problem = build_problem(db, spec)
-        x = problem.initial[None].clone()
-        stages = []
-        limit = spec.solver.time_limit_s
-        for stage in (1, 2) if spec.solver.two_stages else (2,):
-            options = OptimizerOptions(
-                max_iterations=spec.solver.max_iterations,
-                time_limit=limit,
-                tolerance_feasibility=spec.solver.feasibility_tolerance,
-                tolerance_stationarity=spec.solver.optimality_tolerance,
-                scale_constraints=False,
-            )
-            # Stage 2 starts cold: stage 1's penalty, put on the new physics constraints
-            # at once, made it diverge (declared infeasible in 31 s on a 3.5 s jump, where
-            # a cold start reached 9.3e-4).
-            result, report = solve_stage(problem, x, stage, options, callback)
-            x = result.x.detach().clone()
-            stages.append(report)
-        with torch.no_grad():
-            _, _, terms, _ = _Evaluator(problem, 2).evaluate(x)
-        results.append(
-            SynthesisResult(
-                spec=spec,
-                motion=sample_motion(problem, x[0], spec.output_fps),
-                stages=tuple(stages),
-                terms={
-                    "torque": float(terms.torque[0]),
-                    "acceleration": float(terms.acceleration[0]),
-                    "prior": float(terms.prior[0]),
-                    "total": float(terms.total[0]),
-                },
-                unknowns=x[0],
-                series=motion_series(problem, x[0]),
-            )
-        )
+    for index, spec in enumerate(specs):
+        stages = 2 if spec.solver.two_stages else 1
+        on_progress = None if callback is None else _job_callback(callback, index, stages)
+        stop = None if should_stop is None else _job_stop(should_stop, index)
+        results.append(synthesize_one(spec, db, on_progress, stop))
     return results
+
+
+def _job_callback(
+    callback: Callable[[JobProgress], None], job: int, stages: int
+) -> Callable[[Progress, int], None]:
+    return lambda progress, stage: callback(JobProgress(job, stage, stages, progress))
+
+
+def _job_stop(should_stop: Callable[[int], bool], job: int) -> Callable[[], bool]:
+    return lambda: should_stop(job)

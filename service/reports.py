@@ -1,0 +1,63 @@
+"""The JSON report of a synthesized motion, as `lowdim synth --report` writes it and the
+service serves it at ``/v1/jobs/{id}/report.json``."""
+
+from __future__ import annotations
+
+import math
+from dataclasses import asdict
+from typing import Any
+
+from solver.body import build_body
+from solver.check import CheckReport, check_motion
+from solver.database import MotionDatabase
+from solver.synthesis import SynthesisResult
+
+
+def _finite_or_none(row: dict[str, object]) -> dict[str, object]:
+    """JSON has no NaN: a metric with no frames to measure is null."""
+    return {k: None if isinstance(v, float) and not math.isfinite(v) else v for k, v in row.items()}
+
+
+def check_result(result: SynthesisResult, db: MotionDatabase) -> CheckReport:
+    """`lowdim check` of a synthesized motion against its own spec."""
+    record = db.get(result.spec.character.clip)
+    body = build_body(result.motion.skeleton, record.convention, result.spec.character.mass_kg)
+    return check_motion(result.motion, result.spec, body, db=db)
+
+
+def validity_summary(check: CheckReport) -> dict[str, Any]:
+    """Pass/fail with the broken limits and every metric."""
+    return {
+        "passed": check.passed,
+        "failures": list(check.failures),
+        "metrics": [_finite_or_none(asdict(row)) for row in check.rows()],
+    }
+
+
+def synthesis_report(
+    result: SynthesisResult, db: MotionDatabase, check: CheckReport | None = None
+) -> dict[str, Any]:
+    """Stages, objective terms, body model, validity and time series of one solve."""
+    spec = result.spec
+    record = db.get(spec.character.clip)
+    body = build_body(result.motion.skeleton, record.convention, spec.character.mass_kg)
+    check = check if check is not None else check_motion(result.motion, spec, body, db=db)
+    return {
+        "spec": spec.name,
+        "converged": result.converged,
+        "metres_per_unit": result.motion.skeleton.length_unit,
+        "body_mass_kg": spec.character.mass_kg,
+        "body": {
+            "model": "de Leva 1996",
+            "convention": record.convention,
+            "segments": {
+                result.motion.skeleton.names[j]: round(float(m), 4)
+                for j, m in enumerate(body.mass)
+                if m > 0
+            },
+        },
+        "stages": [asdict(s) for s in result.stages],
+        "objective_terms": result.terms,
+        "validity": validity_summary(check),
+        "series": result.series.to_json(),
+    }
