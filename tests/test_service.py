@@ -13,7 +13,6 @@ import pytest
 from httpx_sse import connect_sse
 
 from schemas.spec import BasisChoice, JobSpec
-from service.reports import check_result  # noqa: F401  (the worker's own check path)
 from solver.body import build_body
 from solver.bvh import parse_bvh
 from solver.check import check_motion
@@ -99,7 +98,7 @@ def test_submit_follow_and_download_a_solved_motion(
     assert "Retry-After" not in final.headers
     body = final.json()
     assert body["termination"]["status"] in ("converged", "time_limit", "infeasible")
-    assert [s["stage"] for s in body["termination"]["stages"]][0] == 1
+    assert body["termination"]["stages"][0]["stage"] == 1
     bvh = alice.get(f"/v1/jobs/{job['id']}/result.bvh")
     assert bvh.status_code == 200
     motion = parse_bvh(bvh.content, length_unit=0.01)
