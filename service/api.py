@@ -18,6 +18,7 @@ from fastapi.responses import JSONResponse
 from starlette.exceptions import HTTPException as StarletteHTTPException
 from starlette.types import ASGIApp, Message, Receive, Scope, Send
 
+from schemas.jobs import ProblemDetails
 from service.config import Settings, get_settings
 from service.dispatch import make_dispatcher
 from service.store import JobStore
@@ -201,7 +202,49 @@ def create_app(settings: Settings | None = None) -> FastAPI:
     app.include_router(jobs_router)
     app.include_router(library_router)
     app.include_router(ops_router)
+    _document_problems(app)
     return app
+
+
+def _document_problems(app: FastAPI) -> None:
+    """Declare every error response as what it is: problem+json with the RFC 9457
+    fields (FastAPI documents its own 422 as plain JSON of another shape)."""
+    from fastapi.openapi.utils import get_openapi
+
+    def schema() -> dict[str, Any]:
+        if app.openapi_schema is not None:
+            return app.openapi_schema
+        document = get_openapi(
+            title=app.title,
+            version=app.version,
+            summary=app.summary,
+            description=app.description,
+            routes=app.routes,
+        )
+        components = document.setdefault("components", {}).setdefault("schemas", {})
+        components["ProblemDetails"] = ProblemDetails.model_json_schema(
+            ref_template="#/components/schemas/{model}"
+        )
+        components.pop("HTTPValidationError", None)
+        components.pop("ValidationError", None)
+        problem = {PROBLEM_JSON: {"schema": {"$ref": "#/components/schemas/ProblemDetails"}}}
+        for path, operations in document.get("paths", {}).items():
+            for method, operation in operations.items():
+                responses = operation.setdefault("responses", {})
+                if path.startswith("/v1/"):
+                    responses.setdefault("401", {"description": "missing or unknown API key"})
+                if method == "post":
+                    responses.setdefault("413", {"description": "request body too large"})
+                if operation.get("parameters") or operation.get("requestBody"):
+                    responses.setdefault("422", {"description": "invalid request"})
+                for code, response in responses.items():
+                    if code.isdigit() and int(code) >= 400:
+                        response["content"] = problem
+                        response.setdefault("description", _TITLES.get(int(code), "error"))
+        app.openapi_schema = document
+        return document
+
+    app.openapi = schema  # type: ignore[method-assign]
 
 
 def database(request: Request) -> Any:
