@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import multiprocessing
 import os
+import sys
 import threading
 import time
 from multiprocessing.process import BaseProcess
@@ -133,12 +134,40 @@ def serve(
 def worker(
     data_dir: DataDir = None,
     processes: Annotated[int, typer.Option(help="Worker processes to run.")] = 1,
+    celery: Annotated[
+        bool, typer.Option(help="Run Celery workers on LOWDIM_BROKER_URL instead.")
+    ] = False,
 ) -> None:
     """Run workers alone (the API elsewhere, on the same job table).
 
     Example: lowdim worker --data-dir ./var --processes 2
     """
     settings = _settings(data_dir)
+    if celery:
+        if not settings.broker_url:
+            raise typer.BadParameter("--celery needs LOWDIM_BROKER_URL (amqp://...)")
+        os.environ["LOWDIM_DATA_DIR"] = str(settings.data_dir)
+        os.execv(
+            sys.executable,
+            [
+                sys.executable,
+                "-m",
+                "celery",
+                "-A",
+                "service.celery_app",
+                "worker",
+                "--concurrency",
+                str(processes),
+                "--queues",
+                settings.celery_queue,
+                "--prefetch-multiplier",
+                "1",
+                "--loglevel",
+                "INFO",
+                "--without-gossip",
+                "--without-mingle",
+            ],
+        )
     _store(settings).close()
     supervisor = Supervisor(settings, processes)
     supervisor.start()

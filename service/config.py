@@ -37,6 +37,8 @@ class Settings(BaseSettings):
         description="amqp://... to hand jobs to Celery workers instead of the embedded ones",
     )
 
+    celery_queue: str = Field(default="lowdim", description="the broker queue of the jobs")
+
     # Workers.
     workers: int = Field(default=1, ge=0, le=64, description="worker processes of lowdim serve")
     batch_size: int = Field(default=4, ge=1, le=256, description="jobs a worker claims at once")

@@ -336,6 +336,17 @@ class JobStore:
         with self.engine.connect() as conn:
             return [_decode(r) for r in conn.execute(query)]
 
+    def list_queued(self, batch_key: str, limit: int) -> list[JobRow]:
+        """The oldest queued jobs of one batch key."""
+        query = (
+            sa.select(jobs)
+            .where(jobs.c.state == QUEUED, jobs.c.batch_key == batch_key)
+            .order_by(jobs.c.created_at, jobs.c.id)
+            .limit(limit)
+        )
+        with self.engine.connect() as conn:
+            return [_decode(r) for r in conn.execute(query)]
+
     def queued_count(self, owner: str | None = None) -> int:
         query = sa.select(sa.func.count()).select_from(jobs).where(jobs.c.state == QUEUED)
         if owner is not None:
