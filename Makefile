@@ -4,7 +4,7 @@ VENV ?= .venv
 BIN := $(VENV)/bin
 export LOWDIM_MOCAP_DIR ?= $(abspath ../shared/mocap)
 
-.PHONY: venv test lint format bench-io bench-optimizer bench-dynamics bench-synthesis clean
+.PHONY: venv test lint format bench-io bench-optimizer bench-dynamics bench-synthesis bench-service serve clean
 
 $(BIN)/lowdim: pyproject.toml
 	test -x $(BIN)/python || $(PYTHON) -m venv $(VENV)
@@ -18,6 +18,9 @@ venv: $(BIN)/lowdim
 tests/js/node_modules/three: tests/js/package.json tests/js/package-lock.json
 	npm ci --prefix tests/js --no-audit --no-fund --loglevel=error
 	touch $@
+
+serve: venv
+	$(BIN)/lowdim serve --host 127.0.0.1 --port 8000 --data-dir var
 
 test: venv tests/js/node_modules/three
 	$(BIN)/pytest -q
@@ -42,6 +45,9 @@ bench-dynamics: venv
 
 bench-synthesis: venv
 	$(BIN)/python -m bench.synthesis
+
+bench-service: venv
+	$(BIN)/python -m bench.service
 
 clean:
 	rm -rf $(VENV) .pytest_cache .mypy_cache .ruff_cache
