@@ -3,8 +3,6 @@ batch it can share, and the resource a row of the job table becomes."""
 
 from __future__ import annotations
 
-import hashlib
-import json
 from datetime import UTC, datetime
 from typing import Any
 
@@ -20,6 +18,7 @@ from schemas.spec import JobSpec, PoseRef
 from service.config import Settings
 from service.store import SUCCEEDED, JobRow
 from solver.database import ClipNotFoundError, MotionDatabase
+from solver.problem import structure_key
 
 # Unknown phase durations are bounded by max_duration: the longest the motion can be.
 Location = tuple[str | int, ...]
@@ -88,18 +87,9 @@ def database_errors(spec: JobSpec, db: MotionDatabase) -> list[tuple[Location, s
 
 
 def batch_key(spec: JobSpec) -> str:
-    """Jobs with one key have one problem structure (character, basis, contact
-    schedule, discretization), which one batched solve can serve."""
-    structure = {
-        "character": spec.character.clip,
-        "basis": spec.basis.model_dump(mode="json"),
-        "phases": [[[c.limb, c.part] for c in p.contacts] + [p.duration] for p in spec.phases],
-        "key_poses": [k.time for k in spec.key_poses],
-        "solver": spec.solver.model_dump(
-            mode="json", include={"control_points", "sample_fps", "two_stages", "fixed_mean"}
-        ),
-    }
-    return hashlib.sha256(json.dumps(structure, sort_keys=True).encode()).hexdigest()[:32]
+    """Jobs with one key share one batched solve (:func:`solver.problem.structure_key`:
+    they differ only in foot targets and the start and end poses)."""
+    return structure_key(spec)
 
 
 def capped(spec: JobSpec, settings: Settings) -> JobSpec:

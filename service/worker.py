@@ -34,8 +34,8 @@ from service.reports import check_result, synthesis_report
 from service.store import CANCELLED, FAILED, SUCCEEDED, Claim, JobRow, JobStore
 from solver.bvh import BVHError, format_bvh
 from solver.database import MotionDatabase
-from solver.optimizer import Progress
-from solver.synthesis import SynthesisResult, synthesize_one
+from solver.problem import Problem, build_problem, structure_key
+from solver.synthesis import JobProgress, SynthesisResult, solve_batch
 
 log = logging.getLogger("lowdim.worker")
 
@@ -63,8 +63,10 @@ class _JobState:
     spec: JobSpec
     started: float
     last_write: float = 0.0
+    problem: Problem | None = None
     cancelled: bool = False
     lost: bool = False
+    done: bool = False
     progress: dict[str, Any] = field(default_factory=dict)
 
 
@@ -98,15 +100,14 @@ class Worker:
         return True
 
     def solve_claim(self, claim: Claim) -> None:
-        states = {row.id: s for row in claim.jobs if (s := self._start(row)) is not None}
+        states = [s for row in claim.jobs if (s := self._start(row)) is not None]
         stop = threading.Event()
         beat = threading.Thread(
             target=self._heartbeat, args=(claim.token, states, stop), daemon=True
         )
         beat.start()
         try:
-            for state in states.values():
-                self._solve(claim, state, len(claim.jobs))
+            self._solve(claim.token, [s for s in states if self._build(claim.token, s)])
         finally:
             stop.set()
             beat.join()
@@ -124,42 +125,67 @@ class Worker:
             return None
         return _JobState(row=row, spec=spec, started=time.time())
 
-    def _heartbeat(self, token: str, states: dict[str, _JobState], stop: threading.Event) -> None:
+    def _heartbeat(self, token: str, states: list[_JobState], stop: threading.Event) -> None:
         while not stop.wait(self.settings.lease_seconds / 3):
             try:
                 held = self.store.heartbeat(token, self.settings.lease_seconds)
             except Exception:  # a database hiccup: the next beat tries again
                 log.exception("heartbeat failed")
                 continue
-            for job_id, state in states.items():
-                if job_id not in held and not state.row.finished:
+            for state in states:
+                if state.row.id not in held and not state.done:
                     state.lost = True
 
     # -- one job ----------------------------------------------------------------------
 
-    def _solve(self, claim: Claim, state: _JobState, batch_size: int) -> None:
-        row, spec = state.row, state.spec
-        token = claim.token
-        started = time.perf_counter()
+    def _build(self, token: str, state: _JobState) -> bool:
+        """The job's problem; a spec the database cannot serve fails the job alone."""
         try:
-            result = synthesize_one(
-                spec,
-                self.db,
-                callback=lambda p, stage: self._progress(token, state, p, stage),
-                should_stop=lambda: state.cancelled or state.lost or self.shutting_down.is_set(),
-            )
+            state.problem = build_problem(self.db, state.spec)
         except (ValueError, BVHError, KeyError) as exc:
             self._fail(token, state, ("invalid_spec", f"the spec cannot be solved: {exc}"))
-            return
+            return False
+        return True
+
+    def _solve(self, token: str, states: list[_JobState]) -> None:
+        """The claimed jobs in one batched solve per structure; should a batch crash,
+        its jobs are solved alone so that only the job at fault fails."""
+        groups: dict[str, list[_JobState]] = {}
+        for state in states:
+            groups.setdefault(structure_key(state.spec), []).append(state)
+        for group in groups.values():
+            try:
+                self._solve_group(token, group, len(states))
+            except Exception:
+                log.error("a batch of %d crashed:\n%s", len(group), traceback.format_exc())
+                for state in group:
+                    if not state.done:
+                        self._solve_alone(token, state, len(states))
+
+    def _solve_alone(self, token: str, state: _JobState, batch_size: int) -> None:
+        try:
+            self._solve_group(token, [state], batch_size)
         except Exception as exc:
-            log.error("job %s crashed:\n%s", row.id, traceback.format_exc())
+            log.error("job %s crashed:\n%s", state.row.id, traceback.format_exc())
             self._fail(token, state, ("crash", f"{type(exc).__name__}: {exc}"))
-            return
-        if state.lost or self.shutting_down.is_set():
-            return
-        self._succeed(token, state, result, time.perf_counter() - started, batch_size)
+
+    def _solve_group(self, token: str, group: list[_JobState], batch_size: int) -> None:
+        started = time.perf_counter()
+        results = solve_batch(
+            [s.problem for s in group if s.problem is not None],
+            callback=lambda p: self._progress(token, group[p.job], p),
+            should_stop=lambda job: (
+                group[job].cancelled or group[job].lost or self.shutting_down.is_set()
+            ),
+        )
+        seconds = time.perf_counter() - started
+        for state, result in zip(group, results, strict=True):
+            if state.lost or self.shutting_down.is_set():
+                continue
+            self._succeed(token, state, result, seconds, batch_size)
 
     def _fail(self, token: str, state: _JobState, error: tuple[str, str]) -> None:
+        state.done = True
         if not state.lost:
             self.store.finish(state.row.id, token, FAILED, error=error)
 
@@ -172,6 +198,7 @@ class Worker:
         batch_size: int,
     ) -> None:
         row = state.row
+        state.done = True
         check = check_result(result, self.db)
         report = synthesis_report(result, self.db, check)
         folder = self.settings.results_dir / row.id / token
@@ -197,7 +224,8 @@ class Worker:
         if not done:  # the lease was lost while the result was written
             shutil.rmtree(folder, ignore_errors=True)
 
-    def _progress(self, token: str, state: _JobState, p: Progress, stage: int) -> None:
+    def _progress(self, token: str, state: _JobState, update: JobProgress) -> None:
+        p, stage = update.progress, update.stage
         now = time.perf_counter()
         if now - state.last_write < self.settings.progress_seconds:
             return

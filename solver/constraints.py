@@ -36,10 +36,10 @@ class Constraints:
 
 
 def _pose_coefficients(problem: Problem, mean: Tensor, pose: Tensor) -> Tensor:
-    """``B^T (Q_pose - Qm)``: ``(B, d)``."""
+    """``B^T (Q_pose - Qm)``: ``(B, d)`` of poses ``(B', C)`` and means ``(B, n)``."""
     index = torch.tensor(problem.basis.channel_index)
     B_ = torch.tensor(problem.basis.B, dtype=mean.dtype)
-    return (pose[index] - mean) @ B_
+    return (pose[:, index] - mean) @ B_
 
 
 def pose_constraints(problem: Problem, x: Tensor, motion: Trajectory) -> tuple[Tensor, list[str]]:
@@ -47,8 +47,8 @@ def pose_constraints(problem: Problem, x: Tensor, motion: Trajectory) -> tuple[T
     parts = [
         motion.coefficients[:, 0] - _pose_coefficients(problem, u.mean, problem.start),
         motion.coefficients[:, -1] - _pose_coefficients(problem, u.mean, problem.end),
-        motion.q[:, 0, :3] - problem.start[:3],
-        motion.q[:, -1, :3] - problem.end[:3],
+        motion.q[:, 0, :3] - problem.start[:, :3],
+        motion.q[:, -1, :3] - problem.end[:, :3],
     ]
     names = (
         ["start_pose"] * problem.d

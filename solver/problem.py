@@ -36,6 +36,8 @@ a lift-off or touchdown shows up as acceleration, which the objective penalizes.
 
 from __future__ import annotations
 
+import hashlib
+import json
 import math
 from dataclasses import dataclass, replace
 
@@ -108,14 +110,18 @@ class Problem:
     velocity_weights: ``(F, 2, 3)`` the stance samples of the one-sided velocity
     differences ending at each lift-off and starting at each touchdown, and their
     weights; spline: ``(S, K)``
-    evaluation matrix; targets: ``(S, 2, 3)`` world support centres of the feet (where a
-    foot is up: those of its nearest stance sample); facing: ``(S, 2)`` radians;
+    evaluation matrix; targets: ``(B', S, 2, 3)`` world support centres of the feet (where a
+    foot is up: those of its nearest stance sample); facing: ``(B', S, 2)`` radians;
     blend_index, blend_weight: ``(S, 2)`` each sample's nearest stance sample of each
     foot and the weight of that stance's IK correction there (1 in stance, fading over
-    :data:`BLEND_TIME` in the air); start, end: ``(C,)`` channels of the start and end
-    poses (metres, radians); initial: ``(N,)`` the initial guess; knee_limit: radians of
-    each knee's largest stance flexion; mean_outside: ``(n,)`` the mean pose outside the
-    space (module doc).
+    :data:`BLEND_TIME` in the air); start, end: ``(B', C)`` channels of the start and end
+    poses (metres, radians); initial: ``(B', N)`` the initial guesses; knee_limit: radians
+    of each knee's largest stance flexion; mean_outside: ``(B', n)`` the mean pose outside
+    the space (module doc).
+
+    ``B'`` is 1 for one job's problem and B for a stack of jobs of one structure
+    (:func:`stack_problems`), which differ only in those per-job fields; everything else
+    is shared.
     """
 
     spec: JobSpec
@@ -147,6 +153,11 @@ class Problem:
     fixed_mean: bool
     knee_limit: tuple[float, float]
     mean_outside: Tensor
+
+    @property
+    def jobs(self) -> int:
+        """B': 1 for one job's problem, B for a stack of jobs (:func:`stack_problems`)."""
+        return int(self.initial.shape[0])
 
     @property
     def samples(self) -> int:
@@ -448,15 +459,68 @@ def grid_fields(spec: JobSpec, times: np.ndarray, control_points: int) -> dict[s
         "velocity_stencil": torch.tensor(stencil),
         "velocity_weights": float_tensor(weights),
         "spline": float_tensor(spline.basis(times, 0)),
-        "targets": float_tensor(targets),
-        "facing": float_tensor(facing),
+        "targets": float_tensor(targets)[None],
+        "facing": float_tensor(facing)[None],
         "blend_index": torch.tensor(blend_index),
         "blend_weight": float_tensor(blend_weight),
     }
 
 
+PER_JOB_FIELDS = ("targets", "facing", "start", "end", "initial", "mean_outside")
+
+
+def stack_problems(problems: list[Problem]) -> Problem:
+    """One problem of B jobs for one batched solve: the per-job fields
+    (:data:`PER_JOB_FIELDS`) stacked, the rest shared. The jobs must have one structure
+    (:func:`structure_key` of their specs), else ``ValueError``."""
+    if not problems:
+        raise ValueError("stack_problems needs at least one problem")
+    first = problems[0]
+    keys = {structure_key(p.spec) for p in problems}
+    if len(keys) != 1:
+        raise ValueError("only jobs of one structure (structure_key) can share a solve")
+    if len(problems) == 1:
+        return first
+
+    def cat(field: str) -> Tensor:
+        return torch.cat([getattr(p, field) for p in problems])
+
+    return replace(
+        first,
+        targets=cat("targets"),
+        facing=cat("facing"),
+        start=cat("start"),
+        end=cat("end"),
+        initial=cat("initial"),
+        mean_outside=cat("mean_outside"),
+    )
+
+
+def structure_key(spec: JobSpec) -> str:
+    """Specs with one key build problems that differ only in :data:`PER_JOB_FIELDS`
+    (foot targets and facing, start and end poses): the character and its mass, the
+    basis, the contact schedule with its durations, the controls, weights and solver
+    options but the time limit."""
+    structure = {
+        "character": spec.character.model_dump(mode="json"),
+        "basis": spec.basis.model_dump(mode="json"),
+        "phases": [
+            [[c.limb, c.part] for c in p.contacts] + [p.duration, p.min_duration, p.max_duration]
+            for p in spec.phases
+        ],
+        "key_poses": [k.time for k in spec.key_poses],
+        "controls": spec.controls.model_dump(mode="json"),
+        "weights": spec.weights.model_dump(mode="json"),
+        "solver": spec.solver.model_dump(mode="json", exclude={"time_limit_s"}),
+    }
+    text = json.dumps(structure, sort_keys=True)
+    return hashlib.sha256(text.encode()).hexdigest()[:32]
+
+
 def with_times(problem: Problem, times: np.ndarray) -> Problem:
     """The same problem sampled at other ``times (S',)`` seconds (e.g. output frames)."""
+    if problem.jobs != 1:
+        raise ValueError("with_times needs the problem of one job, not a stack")
     fields = grid_fields(problem.spec, times, problem.control_points)
     return replace(problem, **fields)  # type: ignore[arg-type]
 
@@ -501,12 +565,12 @@ def build_problem(db: MotionDatabase, spec: JobSpec) -> Problem:
         feet=foot_geometry(skeleton),
         legs=legs,  # type: ignore[arg-type]
         **grid,
-        start=float_tensor(start),
-        end=float_tensor(end),
-        initial=float_tensor(initial),
+        start=float_tensor(start)[None],
+        end=float_tensor(end)[None],
+        initial=float_tensor(initial)[None],
         fixed_mean=spec.solver.fixed_mean,
         knee_limit=tuple(knee_limit(leg, skeleton, motions) for leg in legs),  # type: ignore[arg-type]
-        mean_outside=float_tensor(mean_outside(basis, start, end)),
+        mean_outside=float_tensor(mean_outside(basis, start, end))[None],
     )
 
 
@@ -686,9 +750,9 @@ def _legs_by_ik(problem: Problem, q: Tensor, swivel: Tensor) -> tuple[Tensor, Te
             violations.append(torch.zeros(q.shape[:2], dtype=q.dtype))
             excesses.append(torch.zeros(q.shape[:2], dtype=q.dtype))
             continue
-        R_foot = axis_rotation("Y", problem.facing[:, side]).to(q.dtype)  # (S, 3, 3)
+        R_foot = axis_rotation("Y", problem.facing[..., side]).to(q.dtype)  # (B', S, 3, 3)
         centre = torch.tensor(foot.centre, dtype=q.dtype)
-        ankle = problem.targets[:, side] - (R_foot @ centre[:, None])[..., 0]
+        ankle = problem.targets[..., side, :] - (R_foot @ centre[:, None])[..., 0]
         parent = skeleton.parents[leg.hip]
         solution = solve_leg(
             leg, hips[leg.hip][1], hips[parent][0], ankle, R_foot, swivel[..., side], REACH_LIMIT

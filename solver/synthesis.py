@@ -11,7 +11,7 @@ from __future__ import annotations
 
 import time
 from collections.abc import Callable
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import numpy as np
 import torch
@@ -29,11 +29,13 @@ from solver.objective import (
     objective_terms,
     stance_ground,
 )
-from solver.optimizer import MinimizeResult, OptimizerOptions, Progress, minimize
+from solver.optimizer import OptimizerOptions, Progress, minimize
 from solver.problem import (
     Problem,
     Trajectory,
     build_problem,
+    stack_problems,
+    structure_key,
     trajectory,
     with_times,
 )
@@ -103,7 +105,8 @@ class _Evaluator:
         return self.evaluate(x)[3].ineq
 
 
-def _worst_families(cons: Constraints) -> dict[str, float]:
+def _worst_families(cons: Constraints, job: int = 0) -> dict[str, float]:
+    """The largest violation of each constraint family of job ``job``."""
     worst: dict[str, float] = {}
     for values, families, sign in (
         (cons.eq, cons.eq_families, "eq"),
@@ -111,42 +114,8 @@ def _worst_families(cons: Constraints) -> dict[str, float]:
     ):
         violation = values.abs() if sign == "eq" else values.clamp_min(0.0)
         for j, family in enumerate(families):
-            worst[family] = max(worst.get(family, 0.0), float(violation[0, j]))
+            worst[family] = max(worst.get(family, 0.0), float(violation[job, j]))
     return worst
-
-
-def solve_stage(
-    problem: Problem,
-    x0: Tensor,
-    stage: int,
-    options: OptimizerOptions,
-    callback: Callable[[Progress], None] | None = None,
-) -> tuple[MinimizeResult, StageReport]:
-    """Run one stage for a batch of unknowns ``x0 (B, N)`` of one problem structure."""
-    evaluator = _Evaluator(problem, stage)
-    started = time.perf_counter()
-    result = minimize(
-        evaluator.fun,
-        x0,
-        eq=evaluator.eq,
-        ineq=evaluator.ineq,
-        options=options,
-        callback=callback,
-    )
-    with torch.no_grad():
-        cons = _Evaluator(problem, stage).evaluate(result.x)[3]
-    report = StageReport(
-        stage=stage,
-        status=str(
-            result.status[0].value if hasattr(result.status[0], "value") else result.status[0]
-        ),
-        iterations=int(result.iterations[0]),
-        objective=float(result.fun[0]),
-        max_violation=float(result.max_violation[0]),
-        wall_time=time.perf_counter() - started,
-        worst_families=_worst_families(cons),
-    )
-    return result, report
 
 
 def sample_motion(problem: Problem, x: Tensor, fps: float) -> Motion:
@@ -235,7 +204,8 @@ def motion_series(problem: Problem, x: Tensor) -> MotionSeries:
 @dataclass(frozen=True)
 class JobProgress:
     """One inner iteration of one job's solve: which job of the list, which stage (1 or
-    2, of ``stages``), and the optimizer's :class:`~solver.optimizer.Progress`."""
+    2; ``stages`` is how many the solve has), and the optimizer's
+    :class:`~solver.optimizer.Progress`."""
 
     job: int
     stage: int
@@ -243,62 +213,123 @@ class JobProgress:
     progress: Progress
 
 
-def synthesize_one(
-    spec: JobSpec,
-    db: MotionDatabase,
-    callback: Callable[[Progress, int], None] | None = None,
-    should_stop: Callable[[], bool] | None = None,
-) -> SynthesisResult:
-    """Solve one job: its problem, the two stages of Section 4.3, the motion at the
-    spec's output rate. ``callback(progress, stage)`` after every inner iteration;
-    ``should_stop()`` before every evaluation ends the solve ``cancelled``.
+def _status_name(code: object) -> str:
+    return str(code.value if hasattr(code, "value") else code)
 
-    ``spec.solver.time_limit_s`` bounds the whole solve: stage 2 gets what stage 1 left
-    (at least one evaluation, so that it reports ``time_limit`` with its best iterate).
-    """
-    problem = build_problem(db, spec)
-    x = problem.initial[None].clone()
-    stages = []
-    deadline = time.perf_counter() + spec.solver.time_limit_s
-    for stage in (1, 2) if spec.solver.two_stages else (2,):
-        options = OptimizerOptions(
-            max_iterations=spec.solver.max_iterations,
-            time_limit=max(deadline - time.perf_counter(), 1e-3),
-            tolerance_feasibility=spec.solver.feasibility_tolerance,
-            tolerance_stationarity=spec.solver.optimality_tolerance,
-            scale_constraints=False,
-            should_stop=should_stop,
+
+class _Stops:
+    """The optimizer's ``should_stop`` for a batch: each job's own cancellation and
+    wall-clock deadline; remembers which jobs were cancelled (the others that stopped
+    ran out of time)."""
+
+    def __init__(self, problems: list[Problem], should_stop: Callable[[int], bool] | None) -> None:
+        started = time.perf_counter()
+        self.deadlines = [started + p.spec.solver.time_limit_s for p in problems]
+        self.should_stop = should_stop
+        self.cancelled = [False] * len(problems)
+
+    def __call__(self) -> Tensor:
+        now = time.perf_counter()
+        for job in range(len(self.cancelled)):
+            if not self.cancelled[job] and self.should_stop is not None:
+                self.cancelled[job] = bool(self.should_stop(job))
+        return torch.tensor(
+            [c or now >= d for c, d in zip(self.cancelled, self.deadlines, strict=True)]
         )
-        report_stage = None if callback is None else _stage_callback(callback, stage)
-        # Stage 2 starts cold: stage 1's penalty, put on the new physics constraints
-        # at once, made it diverge (declared infeasible in 31 s on a 3.5 s jump, where
-        # a cold start reached 9.3e-4).
-        result, report = solve_stage(problem, x, stage, options, report_stage)
+
+    def status(self, job: int, status: str) -> str:
+        """``cancelled`` by the optimizer means out of time unless the job was cancelled."""
+        return "time_limit" if status == "cancelled" and not self.cancelled[job] else status
+
+
+def solve_batch(
+    problems: list[Problem],
+    callback: Callable[[JobProgress], None] | None = None,
+    should_stop: Callable[[int], bool] | None = None,
+) -> list[SynthesisResult]:
+    """Solve jobs of one structure (:func:`~solver.problem.structure_key`) as one
+    batch: one optimizer run per stage over ``x (B, N)``, each job with its own
+    multipliers, penalty, line search, status, deadline (its spec's ``time_limit_s``
+    for the whole solve) and cancellation (``should_stop(job)``).
+
+    Two stages as Section 4.3, the second without stage 1's multipliers (module doc of
+    :func:`synthesize`). ``callback`` gets a :class:`JobProgress` after every inner
+    iteration of every job.
+    """
+    stack = stack_problems(problems)
+    solver = problems[0].spec.solver
+    stages = (1, 2) if solver.two_stages else (2,)
+    stops = _Stops(problems, should_stop)
+    x = stack.initial.clone()
+    reports: list[list[StageReport]] = [[] for _ in problems]
+    for stage in stages:
+        options = OptimizerOptions(
+            max_iterations=solver.max_iterations,
+            tolerance_feasibility=solver.feasibility_tolerance,
+            tolerance_stationarity=solver.optimality_tolerance,
+            scale_constraints=False,
+            should_stop=stops,
+        )
+        on_progress = None if callback is None else _progress_callback(callback, stage, stages)
+        evaluator = _Evaluator(stack, stage)
+        started = time.perf_counter()
+        # Stage 2 starts cold: stage 1's penalty, put on the new physics constraints at
+        # once, made it diverge (declared infeasible in 31 s on a 3.5 s jump, where a
+        # cold start reached 9.3e-4).
+        result = minimize(
+            evaluator.fun,
+            x,
+            eq=evaluator.eq,
+            ineq=evaluator.ineq,
+            options=options,
+            callback=on_progress,
+        )
+        wall = time.perf_counter() - started
         x = result.x.detach().clone()
-        stages.append(report)
-        if report.status == "cancelled":
+        with torch.no_grad():
+            cons = _Evaluator(stack, stage).evaluate(x)[3]
+        for job, report in enumerate(reports):
+            if report and report[-1].status == "cancelled":
+                continue  # cancelled in stage 1: no stage 2 to report
+            report.append(
+                StageReport(
+                    stage=stage,
+                    status=stops.status(job, _status_name(result.status[job])),
+                    iterations=int(result.iterations[job]),
+                    objective=float(result.fun[job]),
+                    max_violation=float(result.max_violation[job]),
+                    wall_time=wall,
+                    worst_families=_worst_families(cons, job),
+                )
+            )
+        if all(stops.cancelled):
             break
+    return [_result(problem, x[job], tuple(reports[job])) for job, problem in enumerate(problems)]
+
+
+def _progress_callback(
+    callback: Callable[[JobProgress], None], stage: int, stages: tuple[int, ...]
+) -> Callable[[Progress], None]:
+    return lambda p: callback(JobProgress(p.problem, stage, len(stages), p))
+
+
+def _result(problem: Problem, x: Tensor, stages: tuple[StageReport, ...]) -> SynthesisResult:
+    """A job's result from its own problem and its unknowns ``(N,)``."""
     with torch.no_grad():
-        _, _, terms, _ = _Evaluator(problem, 2).evaluate(x)
+        _, _, terms, _ = _Evaluator(problem, 2).evaluate(x[None])
     return SynthesisResult(
-        spec=spec,
-        motion=sample_motion(problem, x[0], spec.output_fps),
-        stages=tuple(stages),
+        spec=problem.spec,
+        motion=sample_motion(problem, x, problem.spec.output_fps),
+        stages=stages,
         terms={
             "torque": float(terms.torque[0]),
             "acceleration": float(terms.acceleration[0]),
             "prior": float(terms.prior[0]),
             "total": float(terms.total[0]),
         },
-        unknowns=x[0],
-        series=motion_series(problem, x[0]),
+        unknowns=x,
+        series=motion_series(problem, x),
     )
-
-
-def _stage_callback(
-    callback: Callable[[Progress, int], None], stage: int
-) -> Callable[[Progress], None]:
-    return lambda progress: callback(progress, stage)
 
 
 def synthesize(
@@ -307,27 +338,35 @@ def synthesize(
     callback: Callable[[JobProgress], None] | None = None,
     should_stop: Callable[[int], bool] | None = None,
 ) -> list[SynthesisResult]:
-    """Solve the jobs, in order (each on its own structure for now; jobs of equal
-    structure could share one batched solve, which the optimizer supports).
+    """Solve the jobs: those of one structure (:func:`~solver.problem.structure_key`)
+    together in one batch (:func:`solve_batch`), the groups one after another.
 
-    ``callback`` gets a :class:`JobProgress` after every inner iteration of any job;
-    ``should_stop(job)`` cancels that job's solve. A spec the database cannot serve
-    raises ``ValueError`` (or :class:`~solver.bvh.BVHError`).
+    ``callback`` gets a :class:`JobProgress` (``job``: the index in ``specs``) after
+    every inner iteration; ``should_stop(job)`` cancels that job. A spec the database
+    cannot serve raises ``ValueError`` (or :class:`~solver.bvh.BVHError`).
     """
-    results = []
+    problems = [build_problem(db, spec) for spec in specs]
+    groups: dict[str, list[int]] = {}
     for index, spec in enumerate(specs):
-        stages = 2 if spec.solver.two_stages else 1
-        on_progress = None if callback is None else _job_callback(callback, index, stages)
-        stop = None if should_stop is None else _job_stop(should_stop, index)
-        results.append(synthesize_one(spec, db, on_progress, stop))
-    return results
+        groups.setdefault(structure_key(spec), []).append(index)
+    results: dict[int, SynthesisResult] = {}
+    for indices in groups.values():
+        solved = solve_batch(
+            [problems[i] for i in indices],
+            None if callback is None else _renumbered(callback, indices),
+            None if should_stop is None else _renumbered_stop(should_stop, indices),
+        )
+        results.update(zip(indices, solved, strict=True))
+    return [results[i] for i in range(len(specs))]
 
 
-def _job_callback(
-    callback: Callable[[JobProgress], None], job: int, stages: int
-) -> Callable[[Progress, int], None]:
-    return lambda progress, stage: callback(JobProgress(job, stage, stages, progress))
+def _renumbered_stop(
+    should_stop: Callable[[int], bool], indices: list[int]
+) -> Callable[[int], bool]:
+    return lambda job: should_stop(indices[job])
 
 
-def _job_stop(should_stop: Callable[[int], bool], job: int) -> Callable[[], bool]:
-    return lambda: should_stop(job)
+def _renumbered(
+    callback: Callable[[JobProgress], None], indices: list[int]
+) -> Callable[[JobProgress], None]:
+    return lambda p: callback(replace(p, job=indices[p.job]))

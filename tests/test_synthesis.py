@@ -65,17 +65,17 @@ def test_phase_boundaries_fall_on_samples(spec: JobSpec) -> None:
 def test_contacts_hold_where_ik_reaches(db: MotionDatabase, spec: JobSpec) -> None:
     """Within 0.02 x the reach limit's softness (solver.ik.ReachLimit) of the targets."""
     problem = build_problem(db, spec)
-    motion = trajectory(problem, problem.initial[None])
+    motion = trajectory(problem, problem.initial)
     fk = forward_kinematics(problem.skeleton, motion.q[0])
     checked = 0
     for side, foot in enumerate(problem.feet):
         R = fk.rotation[:, foot.joint]
         centre = fk.position[:, foot.joint] + (R @ torch.tensor(foot.centre))
         ok = problem.down[:, side] & (motion.reach_violation[0, :, side] == 0)
-        assert torch.allclose(centre[ok], problem.targets[ok, side], atol=2e-5)
+        assert torch.allclose(centre[ok], problem.targets[0, ok, side], atol=2e-5)
         yaw = heading_angle(R[ok])
         assert torch.allclose(
-            torch.cos(yaw - problem.facing[ok, side]), torch.ones_like(yaw), atol=1e-9
+            torch.cos(yaw - problem.facing[0, ok, side]), torch.ones_like(yaw), atol=1e-9
         )
         checked += int(ok.sum())
     assert checked > 10
@@ -87,7 +87,7 @@ def test_problem_layout(db: MotionDatabase, spec: JobSpec) -> None:
     assert problem.samples == sum(steps) + 1
     assert (
         problem.num_unknowns
-        == problem.initial.shape[0]
+        == problem.initial.shape[1]
         == 10 * problem.d + problem.d + 10 * 3 + 10 * 2
     )
     assert problem.flights == 1
@@ -109,14 +109,14 @@ def test_flight_is_ballistic_and_starts_at_the_stance_motion(
     x = problem.initial + 0.05 * torch.randn(
         problem.num_unknowns, generator=generator, dtype=torch.float64
     )
-    motion = trajectory(problem, x[None])
+    motion = trajectory(problem, x)
     com = center_of_mass(problem.body, motion.q[0])
     inner = torch.nonzero(problem.flight).flatten()
     acceleration = (problem.d2 @ com)[inner]
     gravity = torch.tensor(GRAVITY, dtype=torch.float64).expand_as(acceleration)
     assert torch.allclose(acceleration, gravity, atol=1e-9)
     # the velocity gap is what one-sided stance differences and the parabola disagree by
-    initial = trajectory(problem, problem.initial[None])
+    initial = trajectory(problem, problem.initial)
     assert initial.velocity_gap.shape == (1, 1, 2, 3)
     assert float(initial.velocity_gap.abs().max()) > 0.1  # the guess does not push off
     # the samples on either side of the flight are the stance samples at lift-off/touchdown
@@ -128,7 +128,7 @@ def test_flight_is_ballistic_and_starts_at_the_stance_motion(
 def test_evaluator_computes_each_point_once(db: MotionDatabase, spec: JobSpec) -> None:
     problem = build_problem(db, spec)
     evaluator = _Evaluator(problem, stage=2)
-    x = problem.initial[None].clone().requires_grad_(True)
+    x = problem.initial.clone().requires_grad_(True)
     f, eq, ineq = evaluator.fun(x), evaluator.eq(x), evaluator.ineq(x)
     assert evaluator.evaluate(x)[2].total is f
     (f.sum() + eq.sum() + ineq.sum()).backward()
@@ -143,7 +143,7 @@ def test_a_short_solve_improves_on_the_initial_guess(db: MotionDatabase, spec: J
     )
     problem = build_problem(db, quick)
     with torch.no_grad():
-        start = _Evaluator(problem, 1).evaluate(problem.initial[None])
+        start = _Evaluator(problem, 1).evaluate(problem.initial)
     initial_violation = float(torch.cat((start[3].eq.abs(), start[3].ineq.clamp_min(0)), -1).max())
     result = synthesize([quick], db)[0]
     assert [s.stage for s in result.stages] == [1, 2]
@@ -201,8 +201,8 @@ def test_series_split_the_stance_wrench_and_leave_flight_to_the_residual(
     from solver.synthesis import motion_series
 
     problem = build_problem(db, spec)
-    series = motion_series(problem, problem.initial)
-    root_force = evaluate_dynamics(problem, trajectory(problem, problem.initial[None])).root_force
+    series = motion_series(problem, problem.initial[0])
+    root_force = evaluate_dynamics(problem, trajectory(problem, problem.initial)).root_force
     stance = problem.down.any(-1).numpy()
     np.testing.assert_allclose(
         series.foot_forces.sum(-2)[stance], root_force[0].detach().numpy()[stance], atol=1e-8
@@ -233,11 +233,9 @@ def test_stance_knees_have_a_limit_from_the_basis(db: MotionDatabase, spec: JobS
             deepest = max(deepest, float(knee_angle(leg, d)[0].max()))
         assert problem.knee_limit[side] == pytest.approx(deepest + KNEE_MARGIN)
         assert math.radians(60) < problem.knee_limit[side] < math.radians(175)
-    motion = trajectory(problem, problem.initial[None])
+    motion = trajectory(problem, problem.initial)
     assert bool((motion.knee_excess[0][~problem.down] == 0).all())
-    cons = constraints(
-        problem, problem.initial[None], motion, evaluate_dynamics(problem, motion), 1
-    )
+    cons = constraints(problem, problem.initial, motion, evaluate_dynamics(problem, motion), 1)
     assert cons.ineq_families.count("knee_limit") == 2 * problem.samples
 
 
@@ -252,15 +250,15 @@ def test_the_mean_outside_the_space_comes_from_the_start_and_end_poses(
     problem = build_problem(db, spec)
     B = torch.tensor(problem.basis.B)
     index = list(problem.basis.channel_index)
-    average = 0.5 * (problem.start + problem.end)[index]
-    mean = split_unknowns(problem, problem.initial[None]).mean[0]
+    average = 0.5 * (problem.start + problem.end)[0, index]
+    mean = split_unknowns(problem, problem.initial).mean[0]
     outside = mean - B @ (B.T @ mean)
     assert torch.allclose(outside, average - B @ (B.T @ average), atol=1e-12)
     assert torch.allclose(B.T @ mean, torch.tensor(problem.basis.mean) @ B, atol=1e-12)
-    start = mean + B @ (B.T @ (problem.start[index] - mean))
-    half_gap = 0.5 * (problem.start - problem.end)[index]
+    start = mean + B @ (B.T @ (problem.start[0, index] - mean))
+    half_gap = 0.5 * (problem.start - problem.end)[0, index]
     expected = half_gap - B @ (B.T @ half_gap)
-    assert torch.allclose(problem.start[index] - start, expected, atol=1e-10)
+    assert torch.allclose(problem.start[0, index] - start, expected, atol=1e-10)
 
 
 def test_objective_torques_carry_the_ground_reaction_as_check_does(
@@ -274,7 +272,7 @@ def test_objective_torques_carry_the_ground_reaction_as_check_does(
     from solver.objective import actuated_torques, evaluate_dynamics, stance_ground
 
     problem = build_problem(db, spec)
-    motion = trajectory(problem, problem.initial[None])
+    motion = trajectory(problem, problem.initial)
     dynamics = evaluate_dynamics(problem, motion)
     wrenches = stance_ground(problem, dynamics).wrenches
     ours = actuated_torques(problem, dynamics, wrenches)[0]
@@ -311,3 +309,79 @@ def test_objective_torques_carry_the_ground_reaction_as_check_does(
     hanging = dynamics.joint_torque[0][:, list(joints)]
     assert float((ours[stance] - hanging[stance]).abs().max()) > 10.0
     assert torch.allclose(ours[~stance], hanging[~stance], atol=1e-9)
+
+
+def _moved(spec: JobSpec, dx: float) -> JobSpec:
+    """The spec with every foot target moved ``dx`` metres along +X: same structure."""
+    phases = [
+        p.model_copy(
+            update={
+                "contacts": [
+                    c.model_copy(update={"position": (c.position[0] + dx, c.position[1])})
+                    if c.position is not None
+                    else c
+                    for c in p.contacts
+                ]
+            }
+        )
+        for p in spec.phases
+    ]
+    return spec.model_copy(update={"phases": phases, "name": f"moved {dx}"})
+
+
+def test_a_stack_of_jobs_evaluates_as_each_job_alone(db: MotionDatabase, spec: JobSpec) -> None:
+    from solver.problem import stack_problems, structure_key
+
+    other = _moved(spec, 0.15)
+    assert structure_key(other) == structure_key(spec)
+    alone = [build_problem(db, s) for s in (spec, other)]
+    stack = stack_problems(alone)
+    assert stack.jobs == 2 and not torch.equal(stack.targets[0], stack.targets[1])
+    generator = torch.Generator().manual_seed(3)
+    x = stack.initial + 0.02 * torch.randn(stack.initial.shape, generator=generator)
+    together = _Evaluator(stack, 2).evaluate(x)
+    for job, problem in enumerate(alone):
+        one = _Evaluator(problem, 2).evaluate(x[job : job + 1])
+        assert torch.allclose(together[2].total[job], one[2].total[0], rtol=1e-12)
+        assert torch.allclose(together[3].eq[job], one[3].eq[0], rtol=1e-10, atol=1e-12)
+        assert torch.allclose(together[3].ineq[job], one[3].ineq[0], rtol=1e-10, atol=1e-12)
+    heavier = spec.model_copy(
+        update={"character": spec.character.model_copy(update={"mass_kg": 80.0})}
+    )
+    with pytest.raises(ValueError, match="one structure"):
+        stack_problems([alone[0], build_problem(db, heavier)])
+
+
+def test_a_batched_solve_equals_the_jobs_solved_one_by_one(
+    db: MotionDatabase, spec: JobSpec
+) -> None:
+    """Fixed iteration counts, no time limit in play: the same unknowns to round-off
+    (1e-11 after 8 iterations per stage; the problem's stiffness amplifies the batched
+    reductions' different summation order to 1e-4 by 15)."""
+    from solver.synthesis import solve_batch
+
+    short = spec.model_copy(update={"solver": spec.solver.model_copy(update={"max_iterations": 8})})
+    specs = [short, _moved(short, 0.15)]
+    problems = [build_problem(db, s) for s in specs]
+    seen: set[int] = set()
+    together = solve_batch(problems, callback=lambda p: seen.add(p.job))
+    assert seen == {0, 1}
+    for problem, batched in zip(problems, together, strict=True):
+        (alone,) = solve_batch([problem])
+        assert [s.iterations for s in batched.stages] == [s.iterations for s in alone.stages]
+        assert torch.allclose(batched.unknowns, alone.unknowns, rtol=0, atol=1e-8)
+        assert batched.stages[-1].status == alone.stages[-1].status == "max_iterations"
+
+
+def test_cancelling_one_job_of_a_batch_leaves_the_other_running(
+    db: MotionDatabase, spec: JobSpec
+) -> None:
+    from solver.synthesis import solve_batch
+
+    short = spec.model_copy(
+        update={"solver": spec.solver.model_copy(update={"max_iterations": 10})}
+    )
+    problems = [build_problem(db, s) for s in (short, _moved(short, 0.15))]
+    results = solve_batch(problems, should_stop=lambda job: job == 0)
+    assert [s.status for s in results[0].stages] == ["cancelled"]
+    assert [s.status for s in results[1].stages] == ["max_iterations", "max_iterations"]
