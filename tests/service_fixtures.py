@@ -18,6 +18,10 @@ import httpx
 import psutil
 import psycopg
 
+from schemas.spec import BasisChoice, JobSpec
+from solver.database import MotionDatabase
+from solver.sketch import spec_from_clip
+
 POSTGRES = os.environ.get("LOWDIM_TEST_POSTGRES", "postgresql://postgres@127.0.0.1:5432")
 
 
@@ -146,3 +150,15 @@ def wait_for(
             return job
         time.sleep(0.2)
     raise AssertionError(f"job {job_id} never reached {states}: {job}")
+
+
+def quick_jump(db: MotionDatabase, seconds: float) -> JobSpec:
+    """The forward jump of clip 13_11 sketched from the clip, coarse (15 samples/s,
+    K = 10, output at 30 fps), under a wall-clock limit: a real solve of a few seconds."""
+    made = spec_from_clip(
+        db.load("13_11"), db.get("13_11"), BasisChoice(clips=["13_13", "13_39", "13_40"]), "13_11"
+    )
+    solver = made.solver.model_copy(
+        update={"sample_fps": 15.0, "control_points": 10, "time_limit_s": seconds}
+    )
+    return made.model_copy(update={"solver": solver, "output_fps": 30.0, "name": "quick jump"})

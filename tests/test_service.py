@@ -12,13 +12,12 @@ import httpx
 import pytest
 from httpx_sse import connect_sse
 
-from schemas.spec import BasisChoice, JobSpec
+from schemas.spec import JobSpec
 from solver.body import build_body
 from solver.bvh import parse_bvh
 from solver.check import check_motion
 from solver.database import MotionDatabase
-from solver.sketch import spec_from_clip
-from tests.service_fixtures import Service, create_key, wait_for
+from tests.service_fixtures import Service, create_key, quick_jump, wait_for
 
 pytestmark = pytest.mark.slow
 FINISHED = ("succeeded", "failed", "cancelled")
@@ -30,14 +29,7 @@ def db(mocap_dir: Path, tmp_path_factory: pytest.TempPathFactory) -> MotionDatab
 
 
 def quick_spec(db: MotionDatabase, seconds: float) -> JobSpec:
-    """The forward jump of clip 13_11, coarse, under a wall-clock limit."""
-    made = spec_from_clip(
-        db.load("13_11"), db.get("13_11"), BasisChoice(clips=["13_13", "13_39", "13_40"]), "13_11"
-    )
-    solver = made.solver.model_copy(
-        update={"sample_fps": 15.0, "control_points": 10, "time_limit_s": seconds}
-    )
-    return made.model_copy(update={"solver": solver, "output_fps": 30.0, "name": "quick jump"})
+    return quick_jump(db, seconds)
 
 
 def service_env(mocap_dir: Path, cache: Path, **extra: str) -> dict[str, str]:

@@ -20,10 +20,9 @@ from schemathesis.specs.openapi.checks import (
     response_schema_conformance,
 )
 
-from schemas.spec import BasisChoice, JobSpec
+from schemas.spec import JobSpec
 from solver.database import MotionDatabase
-from solver.sketch import spec_from_clip
-from tests.service_fixtures import Service, create_key
+from tests.service_fixtures import Service, create_key, quick_jump
 
 pytestmark = pytest.mark.slow
 QUEUE_LIMIT = 150
@@ -75,14 +74,7 @@ def test_no_request_breaks_the_server_or_the_schema(
 
 
 def _spec(mocap_dir: Path, cache: Path) -> JobSpec:
-    db = MotionDatabase(mocap_dir, cache_dir=cache)
-    made = spec_from_clip(
-        db.load("13_11"), db.get("13_11"), BasisChoice(clips=["13_13", "13_39", "13_40"]), "13_11"
-    )
-    solver = made.solver.model_copy(
-        update={"sample_fps": 15.0, "control_points": 10, "time_limit_s": 2.0}
-    )
-    return made.model_copy(update={"solver": solver, "output_fps": 30.0})
+    return quick_jump(MotionDatabase(mocap_dir, cache_dir=cache), 2.0)
 
 
 def test_two_hundred_submissions_from_twenty_clients(

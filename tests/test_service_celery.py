@@ -17,11 +17,10 @@ import psutil
 import pytest
 from kombu import Connection
 
-from schemas.spec import BasisChoice, JobSpec
+from schemas.spec import JobSpec
 from solver.bvh import parse_bvh
 from solver.database import MotionDatabase
-from solver.sketch import spec_from_clip
-from tests.service_fixtures import Service, postgres_database, wait_for
+from tests.service_fixtures import Service, postgres_database, quick_jump, wait_for
 
 pytestmark = pytest.mark.slow
 BROKER = os.environ.get("LOWDIM_TEST_BROKER", "amqp://guest:guest@127.0.0.1:5672//")
@@ -94,14 +93,7 @@ def cluster(
 
 
 def quick_spec(mocap_dir: Path, cache: Path, seconds: float) -> JobSpec:
-    db = MotionDatabase(mocap_dir, cache_dir=cache)
-    made = spec_from_clip(
-        db.load("13_11"), db.get("13_11"), BasisChoice(clips=["13_13", "13_39", "13_40"]), "13_11"
-    )
-    solver = made.solver.model_copy(
-        update={"sample_fps": 15.0, "control_points": 10, "time_limit_s": seconds}
-    )
-    return made.model_copy(update={"solver": solver, "output_fps": 30.0})
+    return quick_jump(MotionDatabase(mocap_dir, cache_dir=cache), seconds)
 
 
 def _submit(client: httpx.Client, spec: JobSpec) -> str:
