@@ -4,7 +4,7 @@ VENV ?= .venv
 BIN := $(VENV)/bin
 export LOWDIM_MOCAP_DIR ?= $(abspath ../shared/mocap)
 
-.PHONY: venv test lint format bench-io bench-optimizer bench-dynamics bench-synthesis bench-service serve clean
+.PHONY: venv test lint format bench-io bench-optimizer bench-dynamics bench-synthesis bench-service serve studio clean
 
 $(BIN)/lowdim: pyproject.toml
 	test -x $(BIN)/python || $(PYTHON) -m venv $(VENV)
@@ -19,10 +19,19 @@ tests/js/node_modules/three: tests/js/package.json tests/js/package-lock.json
 	npm ci --prefix tests/js --no-audit --no-fund --loglevel=error
 	touch $@
 
-serve: venv
+# The studio's bundle (Vite + TypeScript + three.js), served by the API at /.
+STUDIO_SOURCES := $(wildcard studio/src/*) studio/index.html studio/vite.config.ts studio/tsconfig.json
+studio/dist/index.html: studio/package.json studio/package-lock.json $(STUDIO_SOURCES)
+	npm ci --prefix studio --no-audit --no-fund --loglevel=error
+	npm run --prefix studio build
+	touch $@
+
+studio: studio/dist/index.html
+
+serve: venv studio
 	$(BIN)/lowdim serve --host 127.0.0.1 --port 8000 --data-dir var
 
-test: venv tests/js/node_modules/three
+test: venv tests/js/node_modules/three studio
 	$(BIN)/pytest -q
 
 lint: venv

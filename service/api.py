@@ -15,6 +15,7 @@ from typing import Any
 from fastapi import FastAPI, Request
 from fastapi.exceptions import RequestValidationError
 from fastapi.responses import JSONResponse
+from fastapi.staticfiles import StaticFiles
 from starlette.exceptions import HTTPException as StarletteHTTPException
 from starlette.types import ASGIApp, Message, Receive, Scope, Send
 
@@ -203,7 +204,22 @@ def create_app(settings: Settings | None = None) -> FastAPI:
     app.include_router(library_router)
     app.include_router(ops_router)
     _document_problems(app)
+    _serve_studio(app, settings)
     return app
+
+
+def _serve_studio(app: FastAPI, settings: Settings) -> None:
+    """The studio's static bundle at ``/`` (after the API routes, which win)."""
+    folder = settings.studio_dir
+    if (folder / "index.html").is_file():
+        app.mount("/", StaticFiles(directory=folder, html=True), name="studio")
+        return
+
+    @app.get("/", include_in_schema=False)
+    def _no_studio() -> None:
+        raise ProblemError(
+            404, "Not Found", "the studio is not built: run `make studio` (npm) and restart"
+        )
 
 
 def _document_problems(app: FastAPI) -> None:

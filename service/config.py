@@ -11,6 +11,7 @@ from pydantic_settings import BaseSettings, SettingsConfigDict
 from solver.database import default_cache_dir
 
 EXAMPLES_DIR = Path(__file__).resolve().parents[1] / "examples"
+STUDIO_DIR = Path(__file__).resolve().parents[1] / "studio" / "dist"
 
 
 class Settings(BaseSettings):
@@ -24,6 +25,7 @@ class Settings(BaseSettings):
     )
     cache_dir: Path = Field(default_factory=default_cache_dir, description="index caches")
     examples_dir: Path = Field(default=EXAMPLES_DIR, description="example job specs")
+    studio_dir: Path = Field(default=STUDIO_DIR, description="the studio's built bundle")
 
     # Where jobs live.
     data_dir: Path = Field(default=Path("var"), description="job table and results")
