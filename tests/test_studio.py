@@ -111,3 +111,22 @@ def test_the_database_browser_shows_a_basis_energy_curve(page: tuple[Page, list[
     tab.evaluate("document.querySelector('#database .panel').scrollTop = 0")
     tab.screenshot(path=str(ARTIFACTS / "studio-database.png"), full_page=True)
     assert errors == []
+
+
+def test_footsteps_are_dragged_on_the_ground(page: tuple[Page, list[str]]) -> None:
+    tab, errors = page
+    tab.select_option("#examples", "jump_forward_2s")
+    tab.click("#load-example")
+    before = tab.evaluate("window.__studio.spec().phases[0].contacts[0].position")
+    x, y = tab.evaluate("window.__studio.footstep(0)")
+    tab.mouse.move(x, y)
+    tab.mouse.down()
+    tab.mouse.move(x - 60, y + 40, steps=8)
+    tab.mouse.up()
+    after = tab.evaluate("window.__studio.spec().phases[0].contacts[0].position")
+    assert after != before
+    assert abs(after[0] - before[0]) + abs(after[1] - before[1]) > 0.1  # metres on the ground
+    typed = tab.input_value("#phases input[data-phase='0'][data-contact='0'][data-axis='0']")
+    assert float(typed) == after[0]
+    assert "footstep moved" in tab.inner_text("#message")
+    assert errors == []

@@ -58,10 +58,10 @@ async function guarded(action: () => Promise<void>): Promise<void> {
 // -- the sketch ---------------------------------------------------------------------
 
 function footsteps(spec: JobSpec): Footstep[] {
-  return spec.phases.flatMap((phase) =>
-    phase.contacts
-      .filter((c) => c.position)
-      .map((c) => ({ x: c.position![0], z: c.position![1], facingDeg: c.facing_deg ?? 0 })),
+  return spec.phases.flatMap((phase, i) =>
+    phase.contacts.flatMap((c, k) =>
+      c.position ? [{ x: c.position[0], z: c.position[1], facingDeg: c.facing_deg ?? 0, phase: i, contact: k }] : [],
+    ),
   );
 }
 
@@ -74,6 +74,11 @@ function renderSpec(spec: JobSpec): void {
   ($("w-accel") as HTMLInputElement).value = String(weights.acceleration);
   ($("w-prior") as HTMLInputElement).value = String(weights.prior);
   ($("time-limit") as HTMLInputElement).value = String(spec.solver?.time_limit_s ?? 600);
+  for (const which of ["start", "end"] as const) {
+    const pose = spec[`${which}_pose`] as { clip?: string; frame?: number } | undefined;
+    ($(`${which}-clip`) as HTMLSelectElement).value = pose?.clip ?? "";
+    ($(`${which}-frame`) as HTMLInputElement).value = pose?.clip ? String(pose.frame ?? 0) : "";
+  }
   const body = $("phases").querySelector("tbody")!;
   body.replaceChildren(
     ...spec.phases.map((phase, i) => {
@@ -92,6 +97,7 @@ function renderSpec(spec: JobSpec): void {
     }),
   );
   ($("spec-json") as HTMLTextAreaElement).value = JSON.stringify(spec, null, 2);
+  player.showFootsteps(footsteps(spec));
   drawTimeline($("timeline") as HTMLCanvasElement, spansOfPhases(spec.phases), player.time);
 }
 
@@ -111,6 +117,10 @@ function editedSpec(): JobSpec {
     prior: number("w-prior") ?? 1,
   };
   spec.solver = { ...(spec.solver ?? {}), time_limit_s: number("time-limit") ?? 600 };
+  for (const which of ["start", "end"] as const) {
+    const clip = ($(`${which}-clip`) as HTMLSelectElement).value;
+    if (clip) spec[`${which}_pose`] = { clip, frame: number(`${which}-frame`) ?? 0 };
+  }
   for (const input of $("phases").querySelectorAll<HTMLInputElement>("input[data-duration]")) {
     spec.phases[Number(input.dataset.duration)].duration = input.value === "" ? null : Number(input.value);
   }
@@ -185,7 +195,6 @@ async function loadResult(job: Job): Promise<void> {
   state.report = report;
   player.clear();
   player.addFigure(bvh, report.metres_per_unit, 0x1c1c1c);
-  if (state.spec) player.showFootsteps(footsteps(state.spec));
   const mass = state.spec?.character.mass_kg ?? 70;
   player.showSeries(report.series, mass);
   ($("scrub") as HTMLInputElement).max = String(player.duration);
@@ -226,6 +235,12 @@ async function loadDatabase(): Promise<void> {
   exampleSelect.dataset.examples = JSON.stringify(examples);
   const ids = clips.map((c) => new Option(`${c.id} (${c.behavior})`, c.id));
   ($("from-clip") as HTMLSelectElement).replaceChildren(...ids.map((o) => o.cloneNode(true) as HTMLOptionElement));
+  for (const which of ["start", "end"]) {
+    ($(`${which}-clip`) as HTMLSelectElement).replaceChildren(
+      new Option("as sketched", ""),
+      ...clips.map((c) => new Option(c.id, c.id)),
+    );
+  }
   ($("overlay") as HTMLSelectElement).replaceChildren(new Option("none", ""), ...ids);
   const behaviours = [...new Set(clips.map((c) => c.behavior))].sort();
   ($("behavior") as HTMLSelectElement).replaceChildren(new Option("all", ""), ...behaviours.map((b) => new Option(b, b)));
@@ -310,6 +325,13 @@ function wire(): void {
   ($("speed") as HTMLSelectElement).addEventListener("change", (e) => {
     player.speed = Number((e.target as HTMLSelectElement).value);
   });
+  player.onFootstep = (step) => {
+    if (!state.spec) return;
+    const spec = editedSpec();
+    spec.phases[step.phase].contacts[step.contact].position = [step.x, step.z];
+    renderSpec(spec);
+    say(`phase ${step.phase} footstep moved to x ${step.x} m, z ${step.z} m`);
+  };
   player.onTime = (t) => {
     scrub.value = String(t);
     $("clock").textContent = `${t.toFixed(2)} s`;
@@ -339,7 +361,7 @@ function wire(): void {
 // What the browser tests read: the animation clock and where the figure is.
 declare global {
   interface Window {
-    __studio: { time: () => number; playing: () => boolean; box: () => number[]; progressEvents: () => number; job: () => Job | null; duration: () => number };
+    __studio: { time: () => number; playing: () => boolean; box: () => number[]; progressEvents: () => number; job: () => Job | null; duration: () => number; footstep: (i: number) => number[]; spec: () => JobSpec | null };
   }
 }
 window.__studio = {
@@ -349,6 +371,8 @@ window.__studio = {
   progressEvents: () => state.progressEvents,
   job: () => state.job,
   duration: () => player.duration,
+  footstep: (i: number) => player.footstepOnScreen(i),
+  spec: () => state.spec,
 };
 
 wire();

@@ -9,7 +9,7 @@ const GRAVITY = 9.81;
 
 type Figure = { group: THREE.Group; mixer: THREE.AnimationMixer; duration: number; root: THREE.Bone };
 
-export type Footstep = { x: number; z: number; facingDeg: number };
+export type Footstep = { x: number; z: number; facingDeg: number; phase: number; contact: number };
 
 export class Player {
   readonly scene = new THREE.Scene();
@@ -18,6 +18,10 @@ export class Player {
   private readonly controls: OrbitControls;
   private readonly clock = new THREE.Clock();
   private readonly overlays = new THREE.Group();
+  private readonly footsteps = new THREE.Group();
+  private readonly raycaster = new THREE.Raycaster();
+  private readonly ground = new THREE.Plane(new THREE.Vector3(0, 1, 0), 0);
+  private dragging: THREE.Object3D | null = null;
   private figures: Figure[] = [];
   private series: Series | null = null;
   private weight = 700;
@@ -26,6 +30,8 @@ export class Player {
   playing = false;
   speed = 1;
   onTime: (t: number) => void = () => {};
+  /** A footstep target dragged on the ground to ``(x, z)`` metres. */
+  onFootstep: (step: Footstep) => void = () => {};
 
   constructor(private readonly container: HTMLElement) {
     this.renderer = new THREE.WebGLRenderer({ antialias: true, preserveDrawingBuffer: true });
@@ -38,7 +44,8 @@ export class Player {
     this.scene.background = new THREE.Color(0xf4f5f7);
     this.scene.add(new THREE.HemisphereLight(0xffffff, 0x888888, 2.5));
     const grid = new THREE.GridHelper(12, 24, 0x888888, 0xcccccc);
-    this.scene.add(grid, this.overlays);
+    this.scene.add(grid, this.overlays, this.footsteps);
+    this.listenForDrags(this.renderer.domElement);
     new ResizeObserver(() => this.resize()).observe(container);
     this.resize();
     this.renderer.setAnimationLoop(() => this.frame());
@@ -91,15 +98,61 @@ export class Player {
     this.figures = this.figures.slice(0, 1);
   }
 
+  /** The spec's footstep targets, which the mouse can drag on the ground. */
   showFootsteps(steps: Footstep[]): void {
-    const geometry = new THREE.BoxGeometry(0.1, 0.005, 0.24);
-    const material = new THREE.MeshBasicMaterial({ color: 0x2f7de1, transparent: true, opacity: 0.5 });
+    this.footsteps.clear();
+    const geometry = new THREE.BoxGeometry(0.1, 0.01, 0.24);
+    const material = new THREE.MeshBasicMaterial({ color: 0x2f7de1, transparent: true, opacity: 0.55 });
     for (const step of steps) {
       const mark = new THREE.Mesh(geometry, material);
-      mark.position.set(step.x, 0.003, step.z);
+      mark.position.set(step.x, 0.005, step.z);
       mark.rotation.y = (step.facingDeg * Math.PI) / 180;
-      this.overlays.add(mark);
+      mark.userData.step = step;
+      this.footsteps.add(mark);
     }
+  }
+
+  private pointer(event: PointerEvent, element: HTMLElement): THREE.Vector2 {
+    const rect = element.getBoundingClientRect();
+    return new THREE.Vector2(
+      ((event.clientX - rect.left) / rect.width) * 2 - 1,
+      -((event.clientY - rect.top) / rect.height) * 2 + 1,
+    );
+  }
+
+  private listenForDrags(element: HTMLElement): void {
+    element.addEventListener("pointerdown", (event) => {
+      this.raycaster.setFromCamera(this.pointer(event, element), this.camera);
+      const hit = this.raycaster.intersectObjects(this.footsteps.children)[0];
+      if (!hit) return;
+      this.dragging = hit.object;
+      this.controls.enabled = false;
+      element.setPointerCapture(event.pointerId);
+    });
+    element.addEventListener("pointermove", (event) => {
+      if (!this.dragging) return;
+      this.raycaster.setFromCamera(this.pointer(event, element), this.camera);
+      const point = this.raycaster.ray.intersectPlane(this.ground, new THREE.Vector3());
+      if (point) this.dragging.position.set(point.x, 0.005, point.z);
+    });
+    element.addEventListener("pointerup", () => {
+      if (!this.dragging) return;
+      const mark = this.dragging;
+      this.dragging = null;
+      this.controls.enabled = true;
+      const step = mark.userData.step as Footstep;
+      const round = (v: number) => Math.round(v * 1000) / 1000;
+      this.onFootstep({ ...step, x: round(mark.position.x), z: round(mark.position.z) });
+    });
+  }
+
+  /** Where footstep ``index`` is drawn on the canvas (pixels), for tests. */
+  footstepOnScreen(index: number): number[] {
+    const mark = this.footsteps.children[index];
+    if (!mark) return [];
+    const p = mark.getWorldPosition(new THREE.Vector3()).project(this.camera);
+    const rect = this.renderer.domElement.getBoundingClientRect();
+    return [rect.left + ((p.x + 1) / 2) * rect.width, rect.top + ((1 - p.y) / 2) * rect.height];
   }
 
   /** Ground-reaction arrows (1 m per body weight) and the COM path from a report. */
