@@ -59,6 +59,20 @@ def pose_constraints(problem: Problem, x: Tensor, motion: Trajectory) -> tuple[T
     return torch.cat(parts, dim=-1), names
 
 
+def key_pose_constraints(problem: Problem, x: Tensor) -> tuple[Tensor, list[str]]:
+    """The PCA coefficients at each key pose's time equal its pose's (Section 4.3):
+    ``(B, P d)``."""
+    u = split_unknowns(problem, x)
+    P = problem.key_spline.shape[0]
+    if P == 0:
+        return x.new_zeros((x.shape[0], 0)), []
+    at_keys = problem.key_spline.to(x.dtype) @ u.coefficients  # (B, P, d)
+    index = torch.tensor(problem.basis.channel_index)
+    B_ = torch.tensor(problem.basis.B, dtype=x.dtype)
+    wanted = (problem.key_poses[:, :, index].to(x.dtype) - u.mean[:, None]) @ B_
+    return (at_keys - wanted).flatten(1), ["key_pose"] * (P * problem.d)
+
+
 def continuity_constraints(motion: Trajectory) -> tuple[Tensor, list[str]]:
     """The stance centre of mass moves at its flight parabola's velocity at lift-off and
     touchdown (m/s): no impulse there."""
@@ -175,6 +189,7 @@ def constraints(
     :func:`solver.objective.stance_ground` of the motions, when already computed)."""
     eq_parts = [
         pose_constraints(problem, x, motion),
+        key_pose_constraints(problem, x),
         continuity_constraints(motion),
         height_constraint(problem, dynamics),
     ]

@@ -47,7 +47,7 @@ from torch import Tensor
 
 from schemas.spec import ContactTarget, JobSpec
 from solver.body import Body, build_body
-from solver.check import database_poses, resolve_pose
+from solver.check import PoseSource, database_poses, resolve_pose
 from solver.database import MotionDatabase
 from solver.dynamics import GRAVITY, center_of_mass
 from solver.ground import FootGeometry, foot_geometry
@@ -117,7 +117,8 @@ class Problem:
     :data:`BLEND_TIME` in the air); start, end: ``(B', C)`` channels of the start and end
     poses (metres, radians); initial: ``(B', N)`` the initial guesses; knee_limit: radians
     of each knee's largest stance flexion; mean_outside: ``(B', n)`` the mean pose outside
-    the space (module doc).
+    the space (module doc); key_poses: ``(B', P, C)`` channels of the spec's key poses;
+    key_spline: ``(P, K)`` the spline's evaluation rows at their times.
 
     ``B'`` is 1 for one job's problem and B for a stack of jobs of one structure
     (:func:`stack_problems`), which differ only in those per-job fields; everything else
@@ -153,6 +154,8 @@ class Problem:
     fixed_mean: bool
     knee_limit: tuple[float, float]
     mean_outside: Tensor
+    key_poses: Tensor
+    key_spline: Tensor
 
     @property
     def jobs(self) -> int:
@@ -466,7 +469,7 @@ def grid_fields(spec: JobSpec, times: np.ndarray, control_points: int) -> dict[s
     }
 
 
-PER_JOB_FIELDS = ("targets", "facing", "start", "end", "initial", "mean_outside")
+PER_JOB_FIELDS = ("targets", "facing", "start", "end", "initial", "mean_outside", "key_poses")
 
 
 def stack_problems(problems: list[Problem]) -> Problem:
@@ -493,6 +496,7 @@ def stack_problems(problems: list[Problem]) -> Problem:
         end=cat("end"),
         initial=cat("initial"),
         mean_outside=cat("mean_outside"),
+        key_poses=cat("key_poses"),
     )
 
 
@@ -571,7 +575,28 @@ def build_problem(db: MotionDatabase, spec: JobSpec) -> Problem:
         fixed_mean=spec.solver.fixed_mean,
         knee_limit=tuple(knee_limit(leg, skeleton, motions) for leg in legs),  # type: ignore[arg-type]
         mean_outside=float_tensor(mean_outside(basis, start, end))[None],
+        **_key_pose_fields(spec, skeleton, poses, spline),
     )
+
+
+def _key_pose_fields(
+    spec: JobSpec, skeleton: Skeleton, poses: PoseSource, spline: UniformBSpline
+) -> dict[str, Tensor]:
+    """``key_poses (1, P, C)`` and ``key_spline (P, K)`` of the spec's key poses."""
+    total = float(spline.t1)
+    channels = [
+        resolve_pose(key, skeleton, poses, f"key_poses[{k}]")
+        for k, key in enumerate(spec.key_poses)
+    ]
+    for k, key in enumerate(spec.key_poses):
+        if key.time > total + 1e-9:
+            raise ValueError(
+                f"key_poses[{k}] at {key.time} s is after the motion's end ({total:g} s)"
+            )
+    times = np.array([min(key.time, total) for key in spec.key_poses], dtype=np.float64)
+    rows = spline.basis(times, 0) if len(times) else np.zeros((0, spline.K))
+    values = np.stack(channels) if channels else np.zeros((0, skeleton.num_channels))
+    return {"key_poses": float_tensor(values)[None], "key_spline": float_tensor(rows)}
 
 
 def mean_outside(basis: Basis, start: np.ndarray, end: np.ndarray) -> np.ndarray:

@@ -385,3 +385,33 @@ def test_cancelling_one_job_of_a_batch_leaves_the_other_running(
     results = solve_batch(problems, should_stop=lambda job: job == 0)
     assert [s.status for s in results[0].stages] == ["cancelled"]
     assert [s.status for s in results[1].stages] == ["max_iterations", "max_iterations"]
+
+
+def test_key_poses_constrain_the_coefficients_at_their_times(
+    db: MotionDatabase, spec: JobSpec
+) -> None:
+    """The key-pose residual is the spline of the coefficients at the key time (SciPy's
+    BSpline on the same knots) less the key pose's projection about the mean."""
+    from scipy.interpolate import BSpline
+
+    from schemas.spec import KeyPose
+    from solver.check import database_poses, resolve_pose
+    from solver.constraints import key_pose_constraints
+    from solver.problem import split_unknowns
+    from solver.spline import UniformBSpline
+
+    keyed = spec.model_copy(update={"key_poses": [KeyPose(clip="13_11", frame=250, time=1.3)]})
+    problem = build_problem(db, keyed)
+    assert problem.key_poses.shape == (1, 1, problem.skeleton.num_channels)
+    generator = torch.Generator().manual_seed(5)
+    x = problem.initial + 0.05 * torch.randn(problem.initial.shape, generator=generator)
+    residual, names = key_pose_constraints(problem, x)
+    assert names == ["key_pose"] * problem.d
+    u = split_unknowns(problem, x)
+    spline = UniformBSpline(problem.control_points, 0.0, float(problem.times[-1]))
+    reference = BSpline(spline.knots, u.coefficients[0].numpy(), spline.degree)(1.3)
+    pose = resolve_pose(keyed.key_poses[0], problem.skeleton, database_poses(db), "key")
+    index = list(problem.basis.channel_index)
+    wanted = (pose[index] - u.mean[0].numpy()) @ problem.basis.B
+    assert np.allclose(residual[0].numpy(), reference - wanted, atol=1e-10)
+    assert "key_pose" in _Evaluator(problem, 1).evaluate(x)[3].eq_families
