@@ -129,4 +129,12 @@ def test_footsteps_are_dragged_on_the_ground(page: tuple[Page, list[str]]) -> No
     typed = tab.input_value("#phases input[data-phase='0'][data-contact='0'][data-axis='0']")
     assert float(typed) == after[0]
     assert "footstep moved" in tab.inner_text("#message")
+    tab.click("#add-key")
+    tab.fill("#key-poses input[data-field='frame']", "200")
+    tab.dispatch_event("#key-poses input[data-field='frame']", "change")
+    tab.click("#add-key")  # a second one; the first keeps its frame
+    keys = tab.evaluate("window.__studio.spec().key_poses")
+    assert [k["frame"] for k in keys] == [200, 0] and keys[0]["clip"] == "13_11"
+    tab.click("#key-poses button[data-remove='1']")
+    assert len(tab.evaluate("window.__studio.spec().key_poses")) == 1
     assert errors == []

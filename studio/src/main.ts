@@ -79,6 +79,7 @@ function renderSpec(spec: JobSpec): void {
     ($(`${which}-clip`) as HTMLSelectElement).value = pose?.clip ?? "";
     ($(`${which}-frame`) as HTMLInputElement).value = pose?.clip ? String(pose.frame ?? 0) : "";
   }
+  renderKeyPoses(spec);
   const body = $("phases").querySelector("tbody")!;
   body.replaceChildren(
     ...spec.phases.map((phase, i) => {
@@ -101,6 +102,30 @@ function renderSpec(spec: JobSpec): void {
   drawTimeline($("timeline") as HTMLCanvasElement, spansOfPhases(spec.phases), player.time);
 }
 
+type KeyPose = { time: number; clip: string; frame: number };
+
+function renderKeyPoses(spec: JobSpec): void {
+  const keys = (spec.key_poses as KeyPose[] | undefined) ?? [];
+  const options = state.clips.map((c) => `<option value="${c.id}">${c.id}</option>`).join("");
+  $("key-poses").querySelector("tbody")!.replaceChildren(
+    ...keys.map((key, i) => {
+      const row = document.createElement("tr");
+      row.innerHTML =
+        `<td><input data-key="${i}" data-field="time" type="number" step="0.01" min="0" value="${key.time}" aria-label="key pose ${i} time"></td>` +
+        `<td><select data-key="${i}" data-field="clip" aria-label="key pose ${i} clip">${options}</select></td>` +
+        `<td><input data-key="${i}" data-field="frame" type="number" step="1" min="0" value="${key.frame ?? 0}" aria-label="key pose ${i} frame"></td>` +
+        `<td><button data-remove="${i}" aria-label="remove key pose ${i}">x</button></td>`;
+      row.querySelector("select")!.value = key.clip ?? "";
+      row.querySelector("button")!.addEventListener("click", () => {
+        const edited = editedSpec();
+        (edited.key_poses as KeyPose[]).splice(i, 1);
+        renderSpec(edited);
+      });
+      return row;
+    }),
+  );
+}
+
 function number(id: string): number | null {
   const value = ($(id) as HTMLInputElement).value;
   return value === "" ? null : Number(value);
@@ -121,6 +146,14 @@ function editedSpec(): JobSpec {
     const clip = ($(`${which}-clip`) as HTMLSelectElement).value;
     if (clip) spec[`${which}_pose`] = { clip, frame: number(`${which}-frame`) ?? 0 };
   }
+  const keys: KeyPose[] = [];
+  for (const field of $("key-poses").querySelectorAll<HTMLInputElement | HTMLSelectElement>("[data-key]")) {
+    const i = Number(field.dataset.key);
+    keys[i] = keys[i] ?? { time: 0, clip: "", frame: 0 };
+    if (field.dataset.field === "clip") keys[i].clip = field.value;
+    else keys[i][field.dataset.field as "time" | "frame"] = Number(field.value);
+  }
+  spec.key_poses = keys;
   for (const input of $("phases").querySelectorAll<HTMLInputElement>("input[data-duration]")) {
     spec.phases[Number(input.dataset.duration)].duration = input.value === "" ? null : Number(input.value);
   }
@@ -303,6 +336,14 @@ function wire(): void {
     void guarded(async () => renderSpec(JSON.parse(($("spec-json") as HTMLTextAreaElement).value))),
   );
   $("submit").addEventListener("click", () => void guarded(submit));
+  $("add-key").addEventListener("click", () => {
+    if (!state.spec) return;
+    const spec = editedSpec();
+    const total = spec.phases.reduce((t, p) => t + (p.duration ?? 0), 0);
+    const clip = spec.character.clip;
+    (spec.key_poses as KeyPose[]).push({ time: Math.round(50 * total) / 100, clip, frame: 0 });
+    renderSpec(spec);
+  });
   $("cancel").addEventListener("click", () =>
     void guarded(async () => {
       if (state.job) showJob(await postJson<Job>(state.job.links.cancel, undefined));
