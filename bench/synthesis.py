@@ -6,8 +6,9 @@ and writes ``bench/results/synthesis.json``:
 1. the cost of one evaluation of the problem (unknowns -> trajectory with IK -> inverse
    dynamics -> objective and constraints) and of its gradient, split by step (best of
    several runs), which is what every optimizer iteration pays about once;
-2. one solve, both stages, each under ``LOWDIM_BENCH_STAGE_SECONDS`` (default 120) of
-   wall time: status, iterations, objective, largest violation and its constraint
+2. one solve, both stages, under ``LOWDIM_BENCH_SECONDS`` (default 240) of wall time
+   in all (the spec's ``time_limit_s`` bounds the whole solve; stage 2 gets what stage 1
+   leaves): status, iterations, objective, largest violation and its constraint
    family per stage, and then ``lowdim check``'s metrics of the output motion.
 
 The jump: CMU 13_11 (subject 13's forward jump, a cgspeed-daz BVH) sketched by
@@ -43,7 +44,7 @@ CLIP, BASIS, DIMS, DURATION = "13_11", ["13_13", "13_39", "13_40"], 7, 2.0
 REPEATS = 5
 
 
-def jump_spec(db: MotionDatabase, stage_seconds: float) -> JobSpec:
+def jump_spec(db: MotionDatabase, seconds: float) -> JobSpec:
     """The 2-second jump (module doc)."""
     made = spec_from_clip(db.load(CLIP), db.get(CLIP), BasisChoice(clips=BASIS, dims=DIMS), CLIP)
     phases = list(made.phases)
@@ -53,7 +54,7 @@ def jump_spec(db: MotionDatabase, stage_seconds: float) -> JobSpec:
         update={
             "name": "forward jump, 2 s, 7-D",
             "phases": [first, *phases[1:]],
-            "solver": made.solver.model_copy(update={"time_limit_s": stage_seconds}),
+            "solver": made.solver.model_copy(update={"time_limit_s": seconds}),
         }
     )
 
@@ -106,9 +107,9 @@ def main() -> None:
     mocap = os.environ.get("LOWDIM_MOCAP_DIR")
     if not mocap:
         raise SystemExit("set LOWDIM_MOCAP_DIR to the motion-capture folder")
-    stage_seconds = float(os.environ.get("LOWDIM_BENCH_STAGE_SECONDS", "120"))
+    seconds = float(os.environ.get("LOWDIM_BENCH_SECONDS", "240"))
     db = MotionDatabase(Path(mocap), cache_dir=os.environ.get("LOWDIM_CACHE_DIR"))
-    spec = jump_spec(db, stage_seconds)
+    spec = jump_spec(db, seconds)
     profile = evaluation_profile(db, spec)
     print(f"{spec.name}: {int(profile['unknowns'])} unknowns, {int(profile['samples'])} samples")
     for key, value in profile.items():
@@ -142,7 +143,7 @@ def main() -> None:
     out = {
         "machine": {"platform": platform.platform(), "cpus": os.cpu_count(), "torch_threads": 1},
         "spec": spec.name,
-        "stage_time_limit_s": stage_seconds,
+        "time_limit_s": seconds,
         "evaluation": profile,
         "stages": stages,
         "total_wall_s": wall,

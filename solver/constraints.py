@@ -19,6 +19,7 @@ import torch
 from torch import Tensor
 
 from solver.dynamics import InverseDynamicsResult, momentum
+from solver.ground import heel_lift_support
 from solver.objective import G, StanceGround, stance_ground
 from solver.problem import Problem, Trajectory, split_unknowns
 
@@ -124,7 +125,9 @@ def ground_constraints(
     mu = problem.spec.solver.friction
     push = -fy
     cone = ft2 - mu * mu * fy * fy
-    margins = _edge_margins(problem, k, rows, centre, split.force[..., 1], split.pressure_moment)
+    margins = _edge_margins(
+        problem, k, rows, centre, split.force[..., 1], split.pressure_moment, ground.pitch
+    )
     margins = margins / weight  # (B, S, 2, 4)
     inactive = -torch.ones_like(push)
     down = problem.down[None]
@@ -136,7 +139,13 @@ def ground_constraints(
 
 
 def _edge_margins(  # type: ignore[no-untyped-def]
-    problem: Problem, k, rows: list[int], centre: Tensor, fy: Tensor, pressure_moment: Tensor
+    problem: Problem,
+    k,
+    rows: list[int],
+    centre: Tensor,
+    fy: Tensor,
+    pressure_moment: Tensor,
+    pitch: Tensor,
 ) -> Tensor:
     """Each foot's signed distance of its centre of pressure inside each edge of its
     support polygon times the normal force ``fy (B, S, 2)``, N m ``(B, S, 2, 4)``: linear
@@ -144,7 +153,7 @@ def _edge_margins(  # type: ignore[no-untyped-def]
     inside, without dividing by a force that vanishes at lift-off)."""
     out = []
     for side, (foot, row) in enumerate(zip(problem.feet, rows, strict=True)):
-        local = torch.tensor(foot.polygon, dtype=fy.dtype)  # (4, 3)
+        _, local = heel_lift_support(foot, pitch[..., side].to(fy.dtype))  # (B, S, 4, 3)
         corners = (
             k.origin[..., row, None, :]
             + (k.rotation[..., row, None, :, :] @ local[..., None])[..., 0]
@@ -196,7 +205,7 @@ def constraints(
     ineq_parts = [reach_constraints(motion), knee_constraints(motion)]
     if stage == 2:
         eq_parts.append(flight_constraints(problem, dynamics))
-        ground = stance_ground(problem, dynamics) if ground is None else ground
+        ground = stance_ground(problem, dynamics, motion.pitch) if ground is None else ground
         ineq_parts.append(ground_constraints(problem, dynamics, ground))
     return Constraints(
         eq=torch.cat([v for v, _ in eq_parts], -1),

@@ -14,6 +14,7 @@ about the vertical, from which the friction ratio follows.
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 import numpy as np
@@ -165,3 +166,26 @@ def split_ground_wrench(
             (foot_moment[..., 2], torch.zeros_like(dx), -foot_moment[..., 0]), dim=-1
         ),
     )
+
+
+# How far the support moves toward the toe as the heel lifts: most of the way (90 %, so
+# the polygon keeps a strip at the toe) once the heel is a few degrees up.
+HEEL_LIFT_SCALE = math.radians(5.0)
+TOE_STRIP = 0.9
+
+
+def heel_lift_support(foot: FootGeometry, pitch: Tensor) -> tuple[Tensor, Tensor]:
+    """The support centre ``(..., 3)`` and polygon ``(..., 4, 3)`` in the ankle's frame of
+    a foot whose heel is lifted ``pitch (...)`` radians about the toe: the heel side moves
+    toward the toe by ``TOE_STRIP tanh(pitch / HEEL_LIFT_SCALE)`` of the foot, since a
+    lifted heel bears no load. At zero pitch they are the flat foot's."""
+    dtype = pitch.dtype
+    heel, toe = torch.tensor(foot.heel, dtype=dtype), torch.tensor(foot.toe, dtype=dtype)
+    polygon = torch.tensor(foot.polygon, dtype=dtype)  # heel-, heel+, toe+, toe- corners
+    share = (TOE_STRIP * torch.tanh(pitch / HEEL_LIFT_SCALE))[..., None]  # (..., 1)
+    lifted_heel = heel + share * (toe - heel)
+    centre = 0.5 * (lifted_heel + toe)
+    toward = polygon[[3, 2]] - polygon[[0, 1]]  # each heel corner to its toe corner
+    heel_side = polygon[[0, 1]] + share[..., None] * toward
+    corners = torch.cat((heel_side, polygon[[2, 3]].expand(*pitch.shape, 2, 3)), dim=-2)
+    return centre, corners

@@ -131,7 +131,7 @@ def estimate_hinge_axis(motions: list[Motion], joint: int) -> tuple[float, float
     return (float(axis[0]), float(axis[1]), float(axis[2]))
 
 
-def _rodrigues(axis: Tensor, angle: Tensor) -> Tensor:
+def rodrigues(axis: Tensor, angle: Tensor) -> Tensor:
     """Rotation about unit ``axis (..., 3)`` by ``angle (...)``: ``(..., 3, 3)``."""
     K = _skew(axis)
     s, c = torch.sin(angle)[..., None, None], torch.cos(angle)[..., None, None]
@@ -242,13 +242,13 @@ def solve_leg(
     w = ankle_target - hip_position
     theta, violation = knee_angle(chain, w.norm(dim=-1), limit)
     k = torch.tensor(chain.knee_axis, dtype=dtype).expand_as(w)
-    R_knee = _rodrigues(k, theta)
+    R_knee = rodrigues(k, theta)
     t1 = torch.tensor(chain.thigh, dtype=dtype)
     t2 = torch.tensor(chain.shank, dtype=dtype)
     v = t1 + (R_knee @ t2[:, None])[..., 0]  # hip to ankle, hip frame
     v_world = (parent_rotation @ v[..., None])[..., 0]
     w_hat = _unit(w)
-    R_hip_world = _rodrigues(w_hat, swivel) @ _align(_unit(v_world), w_hat) @ parent_rotation
+    R_hip_world = rodrigues(w_hat, swivel) @ _align(_unit(v_world), w_hat) @ parent_rotation
     R_shank_world = R_hip_world @ R_knee
     return LegSolution(
         hip=parent_rotation.transpose(-1, -2) @ R_hip_world,
@@ -274,7 +274,7 @@ def leg_swivel(
     w_hat = _unit(w)
     theta, _ = knee_angle(chain, w.norm(dim=-1))
     k = torch.tensor(chain.knee_axis, dtype=dtype).expand_as(w)
-    R_knee = _rodrigues(k, theta)
+    R_knee = rodrigues(k, theta)
     t1 = torch.tensor(chain.thigh, dtype=dtype)
     t2 = torch.tensor(chain.shank, dtype=dtype)
     v_world = (parent_rotation @ (t1 + (R_knee @ t2[:, None])[..., 0])[..., None])[..., 0]

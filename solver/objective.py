@@ -25,7 +25,7 @@ from solver.dynamics import (
     inverse_dynamics,
     momentum,
 )
-from solver.ground import FootWrenches, split_ground_wrench
+from solver.ground import FootWrenches, heel_lift_support, split_ground_wrench
 from solver.problem import Problem, Trajectory
 
 G = float(-GRAVITY[1])
@@ -51,21 +51,29 @@ class StanceGround:
     """The feet's world support centres ``(B, S, 2, 3)`` and the ground's action on each
     foot at every sample (``(B, S, 2, ...)``, :class:`solver.ground.FootWrenches`): the
     root's residual wrench split between the feet down (Ko and Badler), nothing where
-    both are up. The objective, the constraints and the report share one."""
+    both are up; ``pitch (B, S, 2)`` the heels' lift it was made with. The objective,
+    the constraints and the report share one."""
 
     centre: Tensor
     wrenches: FootWrenches
+    pitch: Tensor
 
 
-def stance_ground(problem: Problem, dynamics: InverseDynamicsResult) -> StanceGround:
-    """:class:`StanceGround` of a batch of motions."""
+def stance_ground(
+    problem: Problem, dynamics: InverseDynamicsResult, pitch: Tensor | None = None
+) -> StanceGround:
+    """:class:`StanceGround` of a batch of motions whose heels are lifted ``pitch
+    (B, S, 2)`` radians (none: flat feet); a lifted heel moves the support centre toward
+    the toe (:func:`solver.ground.heel_lift_support`)."""
     k = dynamics.kinematics
+    if pitch is None:
+        pitch = k.origin.new_zeros((*k.origin.shape[:2], 2))
     centres = []
-    for foot in problem.feet:
+    for side, foot in enumerate(problem.feet):
         row = k.joints.index(foot.joint)
-        local = torch.tensor(foot.centre, dtype=k.origin.dtype)
+        local, _ = heel_lift_support(foot, pitch[..., side])  # (B, S, 3)
         centres.append(
-            k.origin[..., row, :] + (k.rotation[..., row, :, :] @ local[:, None])[..., 0]
+            k.origin[..., row, :] + (k.rotation[..., row, :, :] @ local[..., None])[..., 0]
         )
     centre = torch.stack(centres, dim=-2)
     wrenches = split_ground_wrench(
@@ -76,7 +84,7 @@ def stance_ground(problem: Problem, dynamics: InverseDynamicsResult) -> StanceGr
         centre,
         problem.down.expand(centre.shape[:-1]),
     )
-    return StanceGround(centre, wrenches)
+    return StanceGround(centre, wrenches, pitch)
 
 
 def actuated_torques(
@@ -118,7 +126,7 @@ def objective_terms(
     dt = problem.quadrature.to(motion.q.dtype)  # (S,) seconds per sample
     weight_metre = problem.body.total_mass * G
     if ground is None:
-        ground = stance_ground(problem, dynamics)
+        ground = stance_ground(problem, dynamics, motion.pitch)
     torque = actuated_torques(problem, dynamics, ground.wrenches) / weight_metre
     GT = ((torque * torque).sum((-1, -2)) * dt).sum(-1)
     rotation = torch.tensor(problem.skeleton.is_rotation_channel)

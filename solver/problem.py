@@ -58,6 +58,7 @@ from solver.ik import (
     knee_angle,
     leg_chain,
     leg_swivel,
+    rodrigues,
     snap_axis,
     solve_leg,
 )
@@ -190,6 +191,7 @@ class Problem:
             "mean": 0 if self.fixed_mean else self.d,
             "root": K * 3,
             "swivel": K * 2,
+            "pitch": K * 2,
         }
 
     @property
@@ -212,12 +214,14 @@ class Problem:
 @dataclass(frozen=True)
 class Unknowns:
     """The unknown vector split into its blocks, batched: coefficients ``(B, K, d)``,
-    mean ``(B, n)``, root ``(B, K, 3)``, swivel ``(B, K, 2)``."""
+    mean ``(B, n)``, root ``(B, K, 3)``, swivel ``(B, K, 2)``, pitch ``(B, K, 2)`` (the
+    feet's heel lift about the toe, radians, >= 0: :func:`lower_bounds`)."""
 
     coefficients: Tensor
     mean: Tensor
     root: Tensor
     swivel: Tensor
+    pitch: Tensor
 
 
 def split_unknowns(problem: Problem, x: Tensor) -> Unknowns:
@@ -236,7 +240,18 @@ def split_unknowns(problem: Problem, x: Tensor) -> Unknowns:
         mean=mean,
         root=parts["root"].reshape(B, K, 3),
         swivel=parts["swivel"].reshape(B, K, 2),
+        pitch=parts["pitch"].reshape(B, K, 2),
     )
+
+
+def lower_bounds(problem: Problem) -> Tensor:
+    """``(N,)`` lower bounds of the unknowns: the pitch block's control points >= 0 (a
+    B-spline lies in the hull of its control points, so the heel never goes below the
+    toe's level), -inf elsewhere."""
+    bounds = []
+    for name, size in problem.sizes().items():
+        bounds.append(torch.full((size,), 0.0 if name == "pitch" else -math.inf))
+    return torch.cat(bounds).to(torch.float64)
 
 
 # -- building a problem ---------------------------------------------------------------
@@ -345,7 +360,7 @@ def _initial_guess(
     parts = [coefficients.ravel()]
     if not fixed_mean:
         parts.append(basis.mean @ basis.B)
-    parts += [root.ravel(), swivel.ravel()]
+    parts += [root.ravel(), swivel.ravel(), np.zeros(2 * spline.K)]
     return np.concatenate(parts)
 
 
@@ -633,7 +648,7 @@ class Trajectory:
     knee_excess: ``(B, S, 2)`` radians of IK knee flexion beyond the knee limit in stance
     (negative: within it; 0 where the foot is up); velocity_gap: ``(B, F, 2, 3)`` m/s,
     the stance centre of mass's velocity (one-sided differences over stance samples) less
-    the parabola's, at lift-off and touchdown.
+    the parabola's, at lift-off and touchdown; pitch: ``(B, S, 2)`` radians of heel lift.
     """
 
     coefficients: Tensor
@@ -643,6 +658,7 @@ class Trajectory:
     reach_violation: Tensor
     knee_excess: Tensor
     velocity_gap: Tensor
+    pitch: Tensor
 
 
 def finite_differences(problem: Problem, x: Tensor) -> tuple[Tensor, Tensor]:
@@ -684,10 +700,11 @@ def trajectory(problem: Problem, x: Tensor) -> Trajectory:
         q = q.index_copy(-1, torch.tensor(basis.held_index), held)
     q = q.index_copy(-1, torch.arange(3), M @ u.root)
     swivel = M @ u.swivel  # (B, S, 2)
-    q, violation, excess = _legs_by_ik(problem, q, swivel)
+    pitch = M @ u.pitch  # (B, S, 2)
+    q, violation, excess = _legs_by_ik(problem, q, swivel, pitch)
     q, gap = _ballistic_flight(problem, q)
     qd, qdd = finite_differences(problem, q)
-    return Trajectory(A, q, qd, qdd, violation, excess, gap)
+    return Trajectory(A, q, qd, qdd, violation, excess, gap, pitch)
 
 
 def _ballistic_flight(problem: Problem, q: Tensor) -> tuple[Tensor, Tensor]:
@@ -763,21 +780,43 @@ def _hinge_channels(
     return torch.stack([sign * flexion if a == channel else zero for a in order], dim=-1)
 
 
-def _legs_by_ik(problem: Problem, q: Tensor, swivel: Tensor) -> tuple[Tensor, Tensor, Tensor]:
+def foot_frames(
+    problem: Problem, side: int, pitch: Tensor, dtype: torch.dtype
+) -> tuple[Tensor, Tensor]:
+    """Where the ankle goes and how it turns so that the foot stands on its target,
+    facing its way, with its heel lifted ``pitch (B, S)`` radians about the toe: world
+    ankle position ``(B, S, 3)`` and rotation ``(B, S, 3, 3)``. At zero pitch the support
+    centre is on the target; lifting the heel keeps the toe where it was (a foot rolls
+    onto its toes before lift-off, which lengthens the leg by up to its length)."""
+    foot = problem.feet[side]
+    R_yaw = axis_rotation("Y", problem.facing[..., side]).to(dtype)  # (B', S, 3, 3)
+    heel, toe = (torch.tensor(v, dtype=dtype) for v in (foot.heel, foot.toe))
+    centre = 0.5 * (heel + toe)
+    up = torch.tensor([0.0, 1.0, 0.0], dtype=dtype)
+    lateral = torch.linalg.cross(up, toe - heel)
+    lateral = lateral / lateral.norm()
+    R_lift = rodrigues(lateral.expand(*pitch.shape, 3), pitch)  # (B, S, 3, 3)
+    R_foot = R_yaw @ R_lift
+    toe_world = problem.targets[..., side, :] + (R_yaw @ (toe - centre)[:, None])[..., 0]
+    ankle = toe_world - (R_foot @ toe[:, None])[..., 0]
+    return ankle, R_foot
+
+
+def _legs_by_ik(
+    problem: Problem, q: Tensor, swivel: Tensor, pitch: Tensor
+) -> tuple[Tensor, Tensor, Tensor]:
     """Leg angles by IK where the foot is down (Section 4.2), and the IK correction of the
     nearest stance fading out in the air (:data:`BLEND_TIME`)."""
     skeleton = problem.skeleton
     hips = ancestor_transforms(skeleton, q, [leg.hip for leg in problem.legs])
     violations, excesses = [], []
-    for side, (leg, foot) in enumerate(zip(problem.legs, problem.feet, strict=True)):
+    for side, leg in enumerate(problem.legs):
         down = problem.down[:, side]
         if not bool(down.any()):
             violations.append(torch.zeros(q.shape[:2], dtype=q.dtype))
             excesses.append(torch.zeros(q.shape[:2], dtype=q.dtype))
             continue
-        R_foot = axis_rotation("Y", problem.facing[..., side]).to(q.dtype)  # (B', S, 3, 3)
-        centre = torch.tensor(foot.centre, dtype=q.dtype)
-        ankle = problem.targets[..., side, :] - (R_foot @ centre[:, None])[..., 0]
+        ankle, R_foot = foot_frames(problem, side, pitch[..., side], q.dtype)
         parent = skeleton.parents[leg.hip]
         solution = solve_leg(
             leg, hips[leg.hip][1], hips[parent][0], ankle, R_foot, swivel[..., side], REACH_LIMIT

@@ -34,6 +34,7 @@ from solver.problem import (
     Problem,
     Trajectory,
     build_problem,
+    lower_bounds,
     stack_problems,
     structure_key,
     trajectory,
@@ -89,7 +90,7 @@ class _Evaluator:
         if key != self._key or self._value is None:
             motion = trajectory(self.problem, x)
             dynamics = evaluate_dynamics(self.problem, motion)
-            ground = stance_ground(self.problem, dynamics)
+            ground = stance_ground(self.problem, dynamics, motion.pitch)
             terms = objective_terms(self.problem, motion, dynamics, ground)
             cons = constraints(self.problem, x, motion, dynamics, self.stage, ground)
             self._key, self._value = key, (motion, dynamics, terms, cons)
@@ -177,7 +178,7 @@ def motion_series(problem: Problem, x: Tensor) -> MotionSeries:
         dynamics = evaluate_dynamics(problem, motion)
         k = dynamics.kinematics
         com = momentum(problem.body, k).com
-        split = stance_ground(problem, dynamics).wrenches
+        split = stance_ground(problem, dynamics, motion.pitch).wrenches
         torques = actuated_torques(problem, dynamics, split)[0]
         about_com = dynamics.root_torque - torch.linalg.cross(
             com - k.origin[..., 0, :], dynamics.root_force, dim=-1
@@ -279,6 +280,7 @@ def solve_batch(
         result = minimize(
             evaluator.fun,
             x,
+            lower=lower_bounds(stack),
             eq=evaluator.eq,
             ineq=evaluator.ineq,
             options=options,

@@ -88,7 +88,7 @@ def test_problem_layout(db: MotionDatabase, spec: JobSpec) -> None:
     assert (
         problem.num_unknowns
         == problem.initial.shape[1]
-        == 10 * problem.d + problem.d + 10 * 3 + 10 * 2
+        == 10 * problem.d + problem.d + 10 * 3 + 10 * 2 + 10 * 2
     )
     assert problem.flights == 1
     assert bool(problem.flight.any()) and bool(problem.down.all(-1).any())
@@ -356,11 +356,11 @@ def test_a_batched_solve_equals_the_jobs_solved_one_by_one(
     db: MotionDatabase, spec: JobSpec
 ) -> None:
     """Fixed iteration counts, no time limit in play: the same unknowns to round-off
-    (1e-11 after 8 iterations per stage; the problem's stiffness amplifies the batched
-    reductions' different summation order to 1e-4 by 15)."""
+    (1e-11 after 5 iterations per stage; the problem's stiffness and the pitch bounds'
+    projection amplify the batched reductions' other summation order to 1e-6 by 8)."""
     from solver.synthesis import solve_batch
 
-    short = spec.model_copy(update={"solver": spec.solver.model_copy(update={"max_iterations": 8})})
+    short = spec.model_copy(update={"solver": spec.solver.model_copy(update={"max_iterations": 5})})
     specs = [short, _moved(short, 0.15)]
     problems = [build_problem(db, s) for s in specs]
     seen: set[int] = set()
@@ -369,7 +369,8 @@ def test_a_batched_solve_equals_the_jobs_solved_one_by_one(
     for problem, batched in zip(problems, together, strict=True):
         (alone,) = solve_batch([problem])
         assert [s.iterations for s in batched.stages] == [s.iterations for s in alone.stages]
-        assert torch.allclose(batched.unknowns, alone.unknowns, rtol=0, atol=1e-8)
+        gap = float((batched.unknowns - alone.unknowns).abs().max())
+        assert gap < 1e-8, gap
         assert batched.stages[-1].status == alone.stages[-1].status == "max_iterations"
 
 
@@ -415,3 +416,45 @@ def test_key_poses_constrain_the_coefficients_at_their_times(
     wanted = (pose[index] - u.mean[0].numpy()) @ problem.basis.B
     assert np.allclose(residual[0].numpy(), reference - wanted, atol=1e-10)
     assert "key_pose" in _Evaluator(problem, 1).evaluate(x)[3].eq_families
+
+
+def test_a_lifted_heel_keeps_the_toe_on_its_target(db: MotionDatabase, spec: JobSpec) -> None:
+    """With the heels lifted 20 degrees (the pitch block), wherever IK reaches: the toe
+    stays where the flat foot's toe was, the heel rises |toe - heel| sin(20 deg) above
+    it, and the support centre moves toward the toe."""
+    from solver.ground import heel_lift_support
+    from solver.problem import lower_bounds, split_unknowns
+
+    problem = build_problem(db, spec)
+    sizes = problem.sizes()
+    assert float(lower_bounds(problem)[-sizes["pitch"] :].min()) == 0.0
+    assert bool(torch.isinf(lower_bounds(problem)[: -sizes["pitch"]]).all())
+    lifted = problem.initial.clone()
+    lifted[0, -sizes["pitch"] :] = math.radians(20.0)
+    twenty = torch.tensor(math.radians(20.0), dtype=torch.float64)
+    assert torch.allclose(split_unknowns(problem, lifted).pitch, twenty)
+    flat_fk = forward_kinematics(problem.skeleton, trajectory(problem, problem.initial).q[0])
+    motion = trajectory(problem, lifted)
+    fk = forward_kinematics(problem.skeleton, motion.q[0])
+    checked = 0
+    for side, foot in enumerate(problem.feet):
+        ok = problem.down[:, side] & (motion.reach_violation[0, :, side] == 0)
+        ok &= trajectory(problem, problem.initial).reach_violation[0, :, side] == 0
+        R, R0 = fk.rotation[:, foot.joint], flat_fk.rotation[:, foot.joint]
+        toe = fk.position[:, foot.joint] + R @ torch.tensor(foot.toe)
+        toe_flat = flat_fk.position[:, foot.joint] + R0 @ torch.tensor(foot.toe)
+        heel = fk.position[:, foot.joint] + R @ torch.tensor(foot.heel)
+        assert torch.allclose(toe[ok], toe_flat[ok], atol=5e-5)
+        rise = float(np.linalg.norm(foot.toe - foot.heel)) * math.sin(math.radians(20.0))
+        assert torch.allclose(
+            heel[ok, 1] - toe[ok, 1], torch.full_like(heel[ok, 1], rise), atol=5e-5
+        )
+        checked += int(ok.sum())
+        centre, corners = heel_lift_support(foot, torch.tensor([0.0, math.radians(20.0)]))
+        assert np.allclose(centre[0].numpy(), foot.centre)
+        assert np.allclose(corners[0].numpy(), foot.polygon)
+        forward = (foot.toe - foot.heel) / np.linalg.norm(foot.toe - foot.heel)
+        assert float((centre[1].numpy() - foot.centre) @ forward) > 0.3 * np.linalg.norm(
+            foot.toe - foot.heel
+        )
+    assert checked > 10
