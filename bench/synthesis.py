@@ -71,13 +71,13 @@ def best_of(fn: Callable[[], object]) -> float:
 def evaluation_profile(db: MotionDatabase, spec: JobSpec) -> dict[str, float]:
     """Seconds per step of one evaluation, and of one evaluation with its gradient."""
     problem = build_problem(db, spec)
-    x = problem.initial[None].clone()
+    x = problem.initial.clone()
     with torch.no_grad():
         motion = trajectory(problem, x)
         dynamics = evaluate_dynamics(problem, motion)
 
         def run_objective() -> None:
-            ground = stance_ground(problem, dynamics)
+            ground = stance_ground(problem, dynamics, motion.pitch)
             objective_terms(problem, motion, dynamics, ground)
             constraints(problem, x, motion, dynamics, 2, ground)
 
@@ -91,7 +91,7 @@ def evaluation_profile(db: MotionDatabase, spec: JobSpec) -> dict[str, float]:
         point = x.clone().requires_grad_(True)
         m = trajectory(problem, point)
         d = evaluate_dynamics(problem, m)
-        ground = stance_ground(problem, d)
+        ground = stance_ground(problem, d, m.pitch)
         terms = objective_terms(problem, m, d, ground)
         c = constraints(problem, point, m, d, 2, ground)
         (terms.total.sum() + c.eq.sum() + c.ineq.sum()).backward()
