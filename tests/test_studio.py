@@ -86,6 +86,8 @@ def test_a_job_submitted_in_the_studio_solves_and_plays(
     assert tab.locator("#force-plot canvas").count() >= 1
     assert tab.locator("#validity tbody tr").count() >= 5
     assert tab.locator("#download-bvh").get_attribute("href", timeout=5_000) != "#"
+    tab.check("#show-basis")
+    tab.wait_for_function("window.__studio.figures() === 4", timeout=30_000)  # + 3 basis clips
     tab.click("#play")  # pause, then scrub to the flight
     tab.fill("#scrub", "1.1")
     tab.dispatch_event("#scrub", "input")

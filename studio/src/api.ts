@@ -7,7 +7,7 @@ export type JobSpec = {
   name: string;
   character: { clip: string; mass_kg?: number };
   phases: Phase[];
-  controls?: { jump_height_m?: number | null };
+  controls?: { jump_height_m?: number | null; jump_length_m?: number | null; turn_deg?: number | null };
   weights?: { torque: number; acceleration: number; prior: number };
   solver?: { time_limit_s?: number; [k: string]: unknown };
   [k: string]: unknown;

@@ -69,6 +69,8 @@ function renderSpec(spec: JobSpec): void {
   state.spec = spec;
   ($("spec-name") as HTMLInputElement).value = spec.name;
   ($("jump-height") as HTMLInputElement).value = String(spec.controls?.jump_height_m ?? "");
+  ($("jump-length") as HTMLInputElement).value = String(spec.controls?.jump_length_m ?? "");
+  ($("turn") as HTMLInputElement).value = String(spec.controls?.turn_deg ?? "");
   const weights = spec.weights ?? { torque: 1, acceleration: 1, prior: 1 };
   ($("w-torque") as HTMLInputElement).value = String(weights.torque);
   ($("w-accel") as HTMLInputElement).value = String(weights.acceleration);
@@ -135,7 +137,12 @@ function number(id: string): number | null {
 function editedSpec(): JobSpec {
   const spec: JobSpec = structuredClone(state.spec!);
   spec.name = ($("spec-name") as HTMLInputElement).value || spec.name;
-  spec.controls = { ...(spec.controls ?? {}), jump_height_m: number("jump-height") };
+  spec.controls = {
+    ...(spec.controls ?? {}),
+    jump_height_m: number("jump-height"),
+    jump_length_m: number("jump-length"),
+    turn_deg: number("turn"),
+  };
   spec.weights = {
     torque: number("w-torque") ?? 1,
     acceleration: number("w-accel") ?? 1,
@@ -389,6 +396,20 @@ function wire(): void {
     }),
   );
   ($("behavior") as HTMLSelectElement).addEventListener("change", renderClips);
+  ($("show-basis") as HTMLInputElement).addEventListener("change", (e) =>
+    void guarded(async () => {
+      player.removeOverlays();
+      if (!(e.target as HTMLInputElement).checked || !state.spec) return;
+      const clips = (state.spec.basis as { clips?: string[] | string } | undefined)?.clips;
+      const ids = Array.isArray(clips) ? clips : [];
+      for (const [i, id] of ids.entries()) {
+        const clip = state.clips.find((c) => c.id === id);
+        if (!clip) continue;
+        // Beside the motion, 1.5 m apart along -X, each on its own skeleton.
+        player.addFigure(await getText(`/v1/motions/${id}.bvh`), clip.length_unit, 0x7048e8, -1.5 * (i + 1));
+      }
+    }),
+  );
   $("energy-button").addEventListener("click", () => void guarded(showEnergy));
   for (const [tab, page] of [["tab-sketch", "sketch"], ["tab-database", "database"]]) {
     $(tab).addEventListener("click", () => {
@@ -402,7 +423,7 @@ function wire(): void {
 // What the browser tests read: the animation clock and where the figure is.
 declare global {
   interface Window {
-    __studio: { time: () => number; playing: () => boolean; box: () => number[]; progressEvents: () => number; job: () => Job | null; duration: () => number; footstep: (i: number) => number[]; spec: () => JobSpec | null };
+    __studio: { time: () => number; playing: () => boolean; box: () => number[]; progressEvents: () => number; job: () => Job | null; duration: () => number; footstep: (i: number) => number[]; figures: () => number; spec: () => JobSpec | null };
   }
 }
 window.__studio = {
@@ -413,6 +434,7 @@ window.__studio = {
   job: () => state.job,
   duration: () => player.duration,
   footstep: (i: number) => player.footstepOnScreen(i),
+  figures: () => player.figureCount,
   spec: () => state.spec,
 };
 

@@ -59,6 +59,10 @@ export class Player {
     this.camera.updateProjectionMatrix();
   }
 
+  get figureCount(): number {
+    return this.figures.length;
+  }
+
   get duration(): number {
     return Math.max(0, ...this.figures.map((f) => f.duration));
   }
@@ -73,11 +77,17 @@ export class Player {
     this.time = 0;
   }
 
-  addFigure(bvh: string, metresPerUnit: number, color: number): void {
+  /** A BVH figure (metres per file unit); with ``besideX``, moved so that its first
+  frame's root stands at ``x = besideX, z = 0`` (a raw clip starts anywhere). */
+  addFigure(bvh: string, metresPerUnit: number, color: number, besideX: number | null = null): void {
     const result = new BVHLoader().parse(bvh);
     const root = result.skeleton.bones[0];
     const group = new THREE.Group();
     group.scale.setScalar(metresPerUnit);
+    const track = result.clip.tracks.find((t) => t.name === `${root.name}.position`);
+    if (besideX !== null && track) {
+      group.position.set(besideX - track.values[0] * metresPerUnit, 0, -track.values[2] * metresPerUnit);
+    }
     group.add(root);
     const helper = new THREE.SkeletonHelper(root);
     const material = helper.material as THREE.LineBasicMaterial;
