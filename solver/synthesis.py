@@ -29,7 +29,7 @@ from solver.objective import (
     objective_terms,
     stance_ground,
 )
-from solver.optimizer import OptimizerOptions, Progress, minimize
+from solver.optimizer import OptimizerOptions, Progress, WarmStart, minimize
 from solver.problem import (
     Problem,
     Trajectory,
@@ -253,8 +253,8 @@ def solve_batch(
     multipliers, penalty, line search, status, deadline (its spec's ``time_limit_s``
     for the whole solve) and cancellation (``should_stop(job)``).
 
-    Two stages as Section 4.3, the second without stage 1's multipliers (module doc of
-    :func:`synthesize`). ``callback`` gets a :class:`JobProgress` after every inner
+    Two stages as Section 4.3, the second started from the first's motion, multipliers
+    and penalty. ``callback`` gets a :class:`JobProgress` after every inner
     iteration of every job.
     """
     stack = stack_problems(problems)
@@ -262,6 +262,7 @@ def solve_batch(
     stages = (1, 2) if solver.two_stages else (2,)
     stops = _Stops(problems, should_stop)
     x = stack.initial.clone()
+    warm: WarmStart | None = None
     reports: list[list[StageReport]] = [[] for _ in problems]
     for stage in stages:
         options = OptimizerOptions(
@@ -274,9 +275,10 @@ def solve_batch(
         on_progress = None if callback is None else _progress_callback(callback, stage, stages)
         evaluator = _Evaluator(stack, stage)
         started = time.perf_counter()
-        # Stage 2 starts cold: stage 1's penalty, put on the new physics constraints at
-        # once, made it diverge (declared infeasible in 31 s on a 3.5 s jump, where a
-        # cold start reached 9.3e-4).
+        # Stage 2 starts from stage 1's multipliers and penalty (its constraints come
+        # first in stage 2's): on the 2 s jump, 3000 iterations reached 2.3e-3 so and
+        # 2.7e-2 from a cold start. (Before the heel lift, stage 1 ended far from
+        # feasible and this warm start diverged.)
         result = minimize(
             evaluator.fun,
             x,
@@ -285,7 +287,9 @@ def solve_batch(
             ineq=evaluator.ineq,
             options=options,
             callback=on_progress,
+            warm_start=warm,
         )
+        warm = result.warm_start()
         wall = time.perf_counter() - started
         x = result.x.detach().clone()
         with torch.no_grad():
