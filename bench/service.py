@@ -22,10 +22,10 @@ import torch
 
 from schemas.spec import BasisChoice, JobSpec
 from service.config import Settings
-from service.jobs import batch_key
 from service.store import SUCCEEDED, JobStore
 from service.worker import Worker
 from solver.database import MotionDatabase
+from solver.problem import structure_key
 from solver.sketch import spec_from_clip
 
 RESULTS = Path(__file__).parent / "results"
@@ -57,7 +57,7 @@ def run_queue(
     store.create_tables()
     for i in range(JOBS):
         job = spec.model_copy(update={"name": f"job {i}"})
-        store.submit("bench", job.name, job.model_dump_json(), batch_key(job), 1)
+        store.submit("bench", job.name, job.model_dump_json(), structure_key(job), 1)
     worker = Worker(local, store, db, f"bench-{batch}")
     claims = 0
     started = time.perf_counter()

@@ -18,7 +18,6 @@ from schemas.spec import JobSpec, PoseRef
 from service.config import Settings
 from service.store import SUCCEEDED, JobRow
 from solver.database import ClipNotFoundError, MotionDatabase
-from solver.problem import structure_key
 
 # Unknown phase durations are bounded by max_duration: the longest the motion can be.
 Location = tuple[str | int, ...]
@@ -84,12 +83,6 @@ def database_errors(spec: JobSpec, db: MotionDatabase) -> list[tuple[Location, s
         if pose.frame is not None and pose.frame >= frames:
             errors.append(((*where, "frame"), f"clip {pose.clip} has {frames} frames"))
     return errors
-
-
-def batch_key(spec: JobSpec) -> str:
-    """Jobs with one key share one batched solve (:func:`solver.problem.structure_key`:
-    they differ only in foot targets and the start and end poses)."""
-    return structure_key(spec)
 
 
 def capped(spec: JobSpec, settings: Settings) -> JobSpec:

@@ -18,13 +18,6 @@ def _finite_or_none(row: dict[str, object]) -> dict[str, object]:
     return {k: None if isinstance(v, float) and not math.isfinite(v) else v for k, v in row.items()}
 
 
-def check_result(result: SynthesisResult, db: MotionDatabase) -> CheckReport:
-    """`lowdim check` of a synthesized motion against its own spec."""
-    record = db.get(result.spec.character.clip)
-    body = build_body(result.motion.skeleton, record.convention, result.spec.character.mass_kg)
-    return check_motion(result.motion, result.spec, body, db=db)
-
-
 def validity_summary(check: CheckReport) -> dict[str, Any]:
     """Pass/fail with the broken limits and every metric."""
     return {

@@ -18,8 +18,9 @@ from schemas.jobs import Job, JobPage, ProblemDetails
 from schemas.spec import JobSpec
 from service.api import ProblemError, database
 from service.deps import AppSettings, Caller, Store
-from service.jobs import batch_key, database_errors, job_resource, limit_errors
+from service.jobs import database_errors, job_resource, limit_errors
 from service.store import FAILED, FINISHED, QUEUED, ApiKey, IdempotencyConflictError, JobRow
+from solver.problem import structure_key
 
 router = APIRouter(prefix="/v1/jobs", tags=["jobs"])
 _errors: dict[int | str, dict[str, Any]] = {
@@ -95,7 +96,7 @@ def submit_job(
             caller.id,
             spec.name,
             spec.model_dump_json(),
-            batch_key(spec),
+            structure_key(spec),
             settings.max_attempts,
             idempotency_key,
         )
@@ -170,7 +171,7 @@ def cancel_job(job_id: str, store: Store, caller: Caller) -> Job:
     return _resource(store, updated)
 
 
-def _result_file(store: Store, settings: AppSettings, row: JobRow, name: str) -> Any:
+def _result_file(settings: AppSettings, row: JobRow, name: str) -> Any:
     if row.state == FAILED:
         raise ProblemError(409, "Conflict", f"job {row.id} failed and has no result")
     if row.result_dir is None:
@@ -195,7 +196,7 @@ def download_result(job_id: str, store: Store, settings: AppSettings, caller: Ca
     """The motion as BVH on the character's skeleton (its best iterate, whatever the
     termination)."""
     row = _owned(store, job_id, caller)
-    path = _result_file(store, settings, row, "result.bvh")
+    path = _result_file(settings, row, "result.bvh")
     return FileResponse(path, media_type="text/plain; charset=utf-8", filename=f"{row.id}.bvh")
 
 
@@ -211,9 +212,7 @@ def download_result(job_id: str, store: Store, settings: AppSettings, caller: Ca
 def download_report(job_id: str, store: Store, settings: AppSettings, caller: Caller) -> Any:
     """Stages, objective terms, validity metrics and time series of the solve."""
     row = _owned(store, job_id, caller)
-    return FileResponse(
-        _result_file(store, settings, row, "report.json"), media_type="application/json"
-    )
+    return FileResponse(_result_file(settings, row, "report.json"), media_type="application/json")
 
 
 @router.get(

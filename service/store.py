@@ -18,7 +18,7 @@ import json
 import secrets
 import time
 import uuid
-from collections.abc import Iterator, Sequence
+from collections.abc import Sequence
 from dataclasses import dataclass
 from typing import Any
 
@@ -531,12 +531,7 @@ class JobStore:
         """Put the jobs still held under a lease back in the queue, this attempt not
         counted (a worker shutting down on purpose); returns how many."""
         with self._begin() as conn:
-            ids = [
-                r[0]
-                for r in conn.execute(
-                    sa.select(jobs.c.id).where(jobs.c.lease_token == token, jobs.c.state == RUNNING)
-                )
-            ]
+            ids = self._held_ids(conn, token)
             if ids:
                 conn.execute(
                     jobs.update()
@@ -553,23 +548,26 @@ class JobStore:
                     self._event(conn, job_id, "state", {"state": QUEUED, "released": True})
         return len(ids)
 
+    @staticmethod
+    def _under_lease(token: str) -> Any:
+        """The rows still running under lease ``token``."""
+        return sa.and_(jobs.c.lease_token == token, jobs.c.state == RUNNING)
+
     def _held(self, job_id: str, token: str) -> Any:
-        return sa.and_(jobs.c.id == job_id, jobs.c.lease_token == token, jobs.c.state == RUNNING)
+        return sa.and_(jobs.c.id == job_id, self._under_lease(token))
+
+    def _held_ids(self, conn: Connection, token: str) -> list[str]:
+        return [r[0] for r in conn.execute(sa.select(jobs.c.id).where(self._under_lease(token)))]
 
     def heartbeat(self, token: str, lease_seconds: float) -> set[str]:
         """Extend the lease; returns the ids still held under it."""
         with self._begin() as conn:
             conn.execute(
                 jobs.update()
-                .where(jobs.c.lease_token == token, jobs.c.state == RUNNING)
+                .where(self._under_lease(token))
                 .values(lease_expires=time.time() + lease_seconds)
             )
-            return {
-                r[0]
-                for r in conn.execute(
-                    sa.select(jobs.c.id).where(jobs.c.lease_token == token, jobs.c.state == RUNNING)
-                )
-            }
+            return set(self._held_ids(conn, token))
 
     def report_progress(self, job_id: str, token: str, progress: dict[str, Any]) -> bool | None:
         """Record a progress update; returns whether cancellation was asked, or None
@@ -630,9 +628,3 @@ class JobStore:
                     final["termination"] = termination.get("status")
                 self._event(conn, job_id, "state", final)
         return bool(done)
-
-    def iter_ids(self, state: str) -> Iterator[str]:
-        with self.engine.connect() as conn:
-            yield from (
-                r[0] for r in conn.execute(sa.select(jobs.c.id).where(jobs.c.state == state))
-            )

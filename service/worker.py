@@ -30,7 +30,7 @@ from pydantic import ValidationError
 from schemas.spec import JobSpec
 from service.config import Settings
 from service.jobs import capped
-from service.reports import check_result, synthesis_report
+from service.reports import synthesis_report
 from service.store import CANCELLED, FAILED, SUCCEEDED, Claim, JobRow, JobStore
 from solver.bvh import BVHError, format_bvh
 from solver.database import MotionDatabase
@@ -199,8 +199,7 @@ class Worker:
     ) -> None:
         row = state.row
         state.done = True
-        check = check_result(result, self.db)
-        report = synthesis_report(result, self.db, check)
+        report = synthesis_report(result, self.db)
         folder = self.settings.results_dir / row.id / token
         write_atomically(folder / "result.bvh", format_bvh(result.motion).encode())
         write_atomically(folder / "report.json", (json.dumps(report, indent=1) + "\n").encode())
@@ -216,7 +215,7 @@ class Worker:
             token,
             final,
             termination=termination,
-            validity={"passed": check.passed, "failures": list(check.failures)},
+            validity={k: report["validity"][k] for k in ("passed", "failures")},
             result_dir=f"{row.id}/{token}",
             solve_seconds=seconds,
             batch_size=batch_size,
@@ -230,8 +229,7 @@ class Worker:
         if now - state.last_write < self.settings.progress_seconds:
             return
         state.last_write = now
-        spec = state.spec
-        stages = 2 if spec.solver.two_stages else 1
+        spec, stages = state.spec, update.stages
         done_stages = stage - 1 if stages == 2 else 0
         by_iterations = (done_stages + p.iteration / spec.solver.max_iterations) / stages
         by_time = (time.time() - state.started) / spec.solver.time_limit_s

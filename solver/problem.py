@@ -198,18 +198,6 @@ class Problem:
     def num_unknowns(self) -> int:
         return sum(self.sizes().values())
 
-    def structure(self) -> tuple[object, ...]:
-        """Jobs with equal structure can be solved in one batch."""
-        return (
-            self.skeleton.signature,
-            self.samples,
-            self.control_points,
-            self.d,
-            self.n,
-            self.fixed_mean,
-            tuple(map(tuple, self.down.tolist())),
-        )
-
 
 @dataclass(frozen=True)
 class Unknowns:
