@@ -122,6 +122,9 @@ class CheckReport:
             CheckRow("foot sliding", v.sliding_mm, t.sliding_mm, "mm"),
             CheckRow("ground penetration", v.penetration_mm, t.penetration_mm, "mm"),
             CheckRow(
+                "velocity jump at contact changes", v.velocity_jump_mps, t.velocity_jump_mps, "m/s"
+            ),
+            CheckRow(
                 f"torque-limit excess ({self.torque.joint})",
                 self.torque.excess * 100,
                 t.torque_excess * 100,
@@ -174,7 +177,18 @@ def spec_schedule(spec: JobSpec, num_frames: int, frame_time: float) -> ContactS
         )
     t = np.arange(num_frames) * frame_time + BOUNDARY_TOLERANCE
     phase_of_frame = np.minimum(np.searchsorted(ends, t, side="right"), len(durations) - 1)
-    return ContactSchedule(table[phase_of_frame])
+    down = table[phase_of_frame]
+    # Each change of contact happens at the phase boundary between its two frames.
+    changes = ContactSchedule(down).changes()
+    boundaries = ends[:-1]
+    instants = (
+        tuple(
+            float(boundaries[np.abs(boundaries - (c - 0.5) * frame_time).argmin()]) for c in changes
+        )
+        if len(boundaries)
+        else ()
+    )
+    return ContactSchedule(down, instants)
 
 
 PoseSource = Callable[[str], Motion]
@@ -295,16 +309,24 @@ def torques_with_ground(
     return torques
 
 
-def torque_peak(torques: Tensor, limits: TorqueLimits, skeleton: Skeleton) -> TorquePeak:
+def torque_peak(
+    torques: Tensor, limits: TorqueLimits, skeleton: Skeleton, spanning: np.ndarray | None = None
+) -> TorquePeak:
     """The joint and frame where ``|torque| / limit`` is largest; torques ``(T, L, 3)`` of
-    ``limits.joints``, the two frames at each end (one-sided differences) left out."""
-    ratio = torques.norm(dim=-1)[2:-2] / torch.tensor(limits.limits)  # (T - 4, L)
+    ``limits.joints``, the two frames at each end (one-sided differences) and the frames
+    ``spanning (T,)`` a contact change (:meth:`ContactSchedule.spanning`) left out."""
+    ratio = torques.norm(dim=-1) / torch.tensor(limits.limits)  # (T, L)
+    left_out = torch.ones(ratio.shape[0], dtype=torch.bool)
+    left_out[2:-2] = False
+    if spanning is not None:
+        left_out |= torch.tensor(spanning)
+    ratio = torch.where(left_out[:, None], torch.zeros((), dtype=ratio.dtype), ratio)
     frame, column = divmod(int(ratio.argmax()), len(limits.joints))
     return TorquePeak(
         joint=skeleton.names[limits.joints[column]],
         role=limits.roles[column],
-        frame=frame + 2,
-        torque_nm=float(torques[frame + 2, column].norm()),
+        frame=frame,
+        torque_nm=float(torques[frame, column].norm()),
         limit_nm=float(limits.limits[column]),
     )
 
@@ -410,4 +432,4 @@ def _torque_check(
     result = inverse_dynamics(body, q, qd, qdd)
     wrenches = ground_wrenches(body, result, schedule)
     torques = torques_with_ground(body, result, wrenches, limits.joints)
-    return torque_peak(torques, limits, body.skeleton)
+    return torque_peak(torques, limits, body.skeleton, schedule.spanning())

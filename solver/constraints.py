@@ -7,8 +7,9 @@ mass in flight, the centre of mass's velocity continuous at lift-off and touchdo
 position is, by construction). Physics: in flight the root's residual torque about the
 centre of mass vanishes (angular momentum is conserved); in stance (second stage only) the
 ground force of each foot after the Ko-Badler split pushes, stays in the friction cone, and
-has its centre of pressure inside the foot. Forces are scaled by body weight, torques by
-body weight x 1 m, lengths are metres.
+has its centre of pressure inside the foot; and (second stage) every limited joint's
+torque magnitude stays within :mod:`solver.limits`. Forces are scaled by body weight,
+torques by body weight x 1 m (the limits by themselves), lengths are metres.
 """
 
 from __future__ import annotations
@@ -18,9 +19,9 @@ from dataclasses import dataclass
 import torch
 from torch import Tensor
 
-from solver.dynamics import InverseDynamicsResult, momentum
+from solver.dynamics import InverseDynamicsResult, dynamics_layout, momentum
 from solver.ground import heel_lift_support
-from solver.objective import G, StanceGround, stance_ground
+from solver.objective import G, StanceGround, actuated_torques, stance_ground
 from solver.problem import Problem, Trajectory, split_unknowns
 
 SOFTMAX_SHARPNESS = 200.0  # 1/m: the soft maximum of COM height is within ~5 mm of the max
@@ -174,8 +175,22 @@ def _edge_margins(  # type: ignore[no-untyped-def]
     return torch.stack(out, dim=-2)
 
 
+def torque_constraints(
+    problem: Problem, dynamics: InverseDynamicsResult, ground: StanceGround
+) -> tuple[Tensor, list[str]]:
+    """``|tau_j|^2 / limit_j^2 - 1 <= 0`` at every sample for every limited joint, with
+    the ground's reaction on the feet (the torques of Equation 6): ``(B, S L)``."""
+    limits = problem.torque_limits
+    joints = list(dynamics_layout(problem.body).joints)[1:]
+    columns = [joints.index(j) for j in limits.joints]
+    torque = actuated_torques(problem, dynamics, ground.wrenches)[..., columns, :]
+    bound = torch.tensor(limits.limits, dtype=torque.dtype)
+    excess = (torque / bound[:, None]).pow(2).sum(-1) - 1.0  # (B, S, L)
+    return excess.flatten(1), ["torque_limit"] * excess[0].numel()
+
+
 def reach_constraints(motion: Trajectory) -> tuple[Tensor, list[str]]:
-    flat = motion.reach_violation.flatten(1)
+    flat = motion.reach_excess.flatten(1)
     return flat, ["contact_reach"] * flat.shape[1]
 
 
@@ -193,8 +208,9 @@ def constraints(
     stage: int,
     ground: StanceGround | None = None,
 ) -> Constraints:
-    """All constraints of a stage: 1 without, 2 with the aggregate-force constraints
-    (flight momentum, ground forces), as the paper's Section 4.3 found best (``ground``:
+    """All constraints of a stage: 1 without, 2 with the torque limits and the
+    aggregate-force constraints (flight momentum, ground forces), as the paper's Section
+    4.3 found best (``ground``:
     :func:`solver.objective.stance_ground` of the motions, when already computed)."""
     eq_parts = [
         pose_constraints(problem, x, motion),
@@ -207,6 +223,7 @@ def constraints(
         eq_parts.append(flight_constraints(problem, dynamics))
         ground = stance_ground(problem, dynamics, motion.pitch) if ground is None else ground
         ineq_parts.append(ground_constraints(problem, dynamics, ground))
+        ineq_parts.append(torque_constraints(problem, dynamics, ground))
     return Constraints(
         eq=torch.cat([v for v, _ in eq_parts], -1),
         ineq=torch.cat([v for v, _ in ineq_parts], -1),

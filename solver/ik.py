@@ -178,8 +178,10 @@ def knee_angle(
     chain: LegChain, distance: Tensor, limit: ReachLimit | None = None
 ) -> tuple[Tensor, Tensor]:
     """Knee flexion that puts the ankle ``distance (...)`` metres from the hip, and the
-    reach violation, both ``(...)``: ``max(distance - reach, 0)`` by default, or as
-    :class:`ReachLimit` says.
+    reach excess, both ``(...)``: ``distance - reach`` by default, or as
+    :class:`ReachLimit` says; positive where the ankle cannot get there. (Signed, not
+    clamped at zero: as a constraint ``<= 0`` it is smooth, a hinge would put a kink
+    into an augmented Lagrangian.)
 
     With ``R(theta)`` the hinge rotation, ``|t1 + R t2|^2 = d^2`` reduces to
     ``a cos(theta) + b sin(theta) = e``; the flexed branch is
@@ -194,7 +196,7 @@ def knee_angle(
         else:
             reached = torch.minimum(distance, torch.tensor(longest, dtype=distance.dtype))
         theta, _ = knee_angle(chain, reached)
-        return theta, (distance - longest).clamp_min(0.0)
+        return theta, distance - longest
     dtype = distance.dtype
     t1 = torch.tensor(chain.thigh, dtype=dtype)
     t2 = torch.tensor(chain.shank, dtype=dtype)
@@ -206,19 +208,24 @@ def knee_angle(
     r = torch.hypot(a, b)
     ratio = (e / r).clamp(-1.0 + 1e-12, 1.0 - 1e-12)
     theta = torch.atan2(b, a) + torch.acos(ratio)
-    return theta, (distance - chain.reach).clamp_min(0.0)
+    return theta, distance - chain.reach
 
 
 @dataclass(frozen=True)
 class LegSolution:
     """Local rotations of hip, knee and ankle ``(..., 3, 3)``, the knee flexion and the
-    reach violation ``(...)`` (metres; zero when the target is reachable)."""
+    reach excess ``(...)`` (metres beyond the reach, :func:`knee_angle`)."""
 
     hip: Tensor
     knee: Tensor
     ankle: Tensor
     flexion: Tensor
-    reach_violation: Tensor
+    reach_excess: Tensor
+
+    @property
+    def reach_violation(self) -> Tensor:
+        """``(...)`` metres the target is out of reach, zero when reachable."""
+        return self.reach_excess.clamp_min(0.0)
 
 
 def solve_leg(
@@ -240,7 +247,7 @@ def solve_leg(
     """
     dtype = hip_position.dtype
     w = ankle_target - hip_position
-    theta, violation = knee_angle(chain, w.norm(dim=-1), limit)
+    theta, excess = knee_angle(chain, w.norm(dim=-1), limit)
     k = torch.tensor(chain.knee_axis, dtype=dtype).expand_as(w)
     R_knee = rodrigues(k, theta)
     t1 = torch.tensor(chain.thigh, dtype=dtype)
@@ -255,7 +262,7 @@ def solve_leg(
         knee=R_knee,
         ankle=R_shank_world.transpose(-1, -2) @ foot_rotation,
         flexion=theta,
-        reach_violation=violation,
+        reach_excess=excess,
     )
 
 

@@ -4,12 +4,14 @@ A motion is sampled on a uniform grid of ``S`` times over its phases. Its unknow
 job, are the B-spline control points of
 
 * the PCA coefficients ``A(t)`` (``K x d``), with ``Q(t) = Qm + B A(t)`` (Equation 1),
-* the mean pose ``Qm`` inside the space (``d``: ``Qm = P Q_pose + B m``, held at the
-  basis mean when the spec asks), where ``P = I - B B^T`` and ``Q_pose`` the average of
-  the start and end poses: the mean's part outside the space reaches no objective term
-  but the small torque one and drifts (52 degrees off the start and end poses in a long
-  solve), and this choice meets the start and end poses in the full space as well as one
-  mean can,
+* the mean pose ``Qm`` inside the space (``d``: ``Qm(t) = P Q_pose(t) + B m``, held at
+  the basis mean when the spec asks), where ``P = I - B B^T`` and ``Q_pose(t)`` moves
+  linearly in time from the start pose to the end pose: the mean's part outside the
+  space reaches no objective term but the small torque one and drifts when unknown (52
+  degrees off the start and end poses in a long solve), one constant mean misses one of
+  the two poses by half their difference outside the space (8 degrees RMS on a forward
+  jump), and this one meets both in the full space where the pose constraints of
+  Section 4.3 hold inside it; it has no acceleration,
 * the root position ``p(t)`` (``K x 3``),
 * the knee swivel of each leg ``P(t)`` (``K x 2``, Section 4.2).
 
@@ -28,10 +30,17 @@ has no impulse at lift-off.
 
 The samples divide every phase evenly at about ``sample_fps``, so that lift-off and
 touchdown fall on samples; a sample on a phase boundary is in contact with every foot that
-is down in either phase (the instant of lift-off or touchdown). Velocities and
-accelerations are finite differences on this grid, exact on quadratics, for every channel
-alike: IK-driven and PCA-driven samples then share one derivative rule, and a mismatch at
-a lift-off or touchdown shows up as acceleration, which the objective penalizes.
+is down in either phase (the instant of lift-off or touchdown). Two more stance samples lie
+:data:`PROBE_STEP` and twice that before each lift-off and after each touchdown: the
+stance centre of mass's velocity there is then a derivative in time (to ~1e-4 m/s), not a
+difference over a 30 Hz step that a 120 fps motion shows as a 2 cm/s impulse.
+
+Velocities and accelerations are finite differences on this grid, exact on quadratics,
+for every channel alike (IK-driven and PCA-driven samples share one derivative rule)
+and within one contact regime: the stencil of a stance sample never reaches into a flight,
+so the acceleration at a lift-off or touchdown sample is the stance motion's own (the
+ground force may drop to nothing at lift-off: acceleration is discontinuous there) and
+the flight's stencils end on the boundary samples, whose positions the flights share.
 """
 
 from __future__ import annotations
@@ -49,6 +58,7 @@ from schemas.spec import ContactTarget, JobSpec
 from solver.body import Body, build_body
 from solver.check import PoseSource, database_poses, resolve_pose
 from solver.database import MotionDatabase
+from solver.differences import TIME_EPS, difference_weights
 from solver.dynamics import GRAVITY, center_of_mass
 from solver.ground import FootGeometry, foot_geometry
 from solver.ik import (
@@ -63,6 +73,7 @@ from solver.ik import (
     solve_leg,
 )
 from solver.kinematics import forward_kinematics, local_rotations
+from solver.limits import TorqueLimits, torque_limits
 from solver.motion import Motion
 from solver.pca import Basis, build_basis
 from solver.rotation import axis_rotation, euler_alternative, matrix_to_euler
@@ -118,8 +129,10 @@ class Problem:
     :data:`BLEND_TIME` in the air); start, end: ``(B', C)`` channels of the start and end
     poses (metres, radians); initial: ``(B', N)`` the initial guesses; knee_limit: radians
     of each knee's largest stance flexion; mean_outside: ``(B', n)`` the mean pose outside
-    the space (module doc); key_poses: ``(B', P, C)`` channels of the spec's key poses;
-    key_spline: ``(P, K)`` the spline's evaluation rows at their times.
+    the space halfway through the motion, outside_drift: ``(B', n)`` its change from the
+    start to the end (module doc); torque_limits: the limited joints and their limits;
+    key_poses: ``(B', P, C)`` channels of the spec's key poses; key_spline: ``(P, K)``
+    the spline's evaluation rows at their times.
 
     ``B'`` is 1 for one job's problem and B for a stack of jobs of one structure
     (:func:`stack_problems`), which differ only in those per-job fields; everything else
@@ -155,6 +168,8 @@ class Problem:
     fixed_mean: bool
     knee_limit: tuple[float, float]
     mean_outside: Tensor
+    outside_drift: Tensor
+    torque_limits: TorqueLimits
     key_poses: Tensor
     key_spline: Tensor
 
@@ -244,8 +259,8 @@ def lower_bounds(problem: Problem) -> Tensor:
 
 # -- building a problem ---------------------------------------------------------------
 
-# Two times closer than this are the same instant (a sample on a phase boundary).
-TIME_EPS = 1e-9
+# Seconds between the stance samples next to a lift-off or touchdown (module doc).
+PROBE_STEP = 1.0 / 600.0
 
 
 def phase_bounds(spec: JobSpec) -> np.ndarray:
@@ -260,13 +275,22 @@ def phase_bounds(spec: JobSpec) -> np.ndarray:
 
 def phase_samples(spec: JobSpec) -> np.ndarray:
     """Sample times ``(S,)``: every phase divided evenly at about ``spec.solver.sample_fps``
-    (a flight into at least two steps, so it has an inner sample), boundaries included."""
+    (a flight into at least two steps, so it has an inner sample), boundaries included,
+    and the probe samples :data:`PROBE_STEP` and twice that on the stance side of every
+    lift-off and touchdown (module doc)."""
     bounds = phase_bounds(spec)
     pieces = [np.zeros(1)]
-    for phase, t0, t1 in zip(spec.phases, bounds[:-1], bounds[1:], strict=True):
+    for i, (phase, t0, t1) in enumerate(zip(spec.phases, bounds[:-1], bounds[1:], strict=True)):
         steps = max(round((t1 - t0) * spec.solver.sample_fps), 2 if phase.is_flight else 1)
         pieces.append(np.linspace(t0, t1, steps + 1)[1:])
-    times = np.concatenate(pieces)
+        if phase.is_flight:
+            continue
+        probes = PROBE_STEP * np.array([1.0, 2.0])
+        if i > 0 and spec.phases[i - 1].is_flight:
+            pieces.append(t0 + probes[probes < 0.5 * (t1 - t0)])
+        if i + 1 < len(spec.phases) and spec.phases[i + 1].is_flight:
+            pieces.append(t1 - probes[probes < 0.5 * (t1 - t0)])
+    times = np.unique(np.concatenate(pieces))
     if len(times) < 4:
         times = np.linspace(0.0, bounds[-1], 4)
     return times
@@ -384,32 +408,53 @@ def fill_targets(
     return targets[index, sides], facing[index, sides]
 
 
-def difference_weights(points: np.ndarray, at: float, order: int) -> np.ndarray:
-    """Weights of the finite difference of ``order`` at ``at`` from values at ``points``
-    (exact on polynomials of degree ``len(points) - 1``)."""
-    h = points - at
-    scale = max(float(np.abs(h).max()), TIME_EPS)
-    vandermonde = np.vander(h / scale, increasing=True).T
-    rhs = np.zeros(len(points))
-    rhs[order] = math.factorial(order)
-    return np.linalg.solve(vandermonde, rhs) / scale**order
-
-
-def difference_matrices(times: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+def difference_matrices(
+    times: np.ndarray, segments: np.ndarray | None = None
+) -> tuple[np.ndarray, np.ndarray]:
     """``(S, S)`` first and second differences on ``times (S,)``, ``S >= 4``: three-point
-    central stencils inside, four-point one-sided ones at the ends; both exact on
-    quadratics (the second differences of a parabola are its acceleration)."""
+    central stencils inside, three- and four-point one-sided ones at the ends; both exact
+    on quadratics (the second differences of a parabola are its acceleration).
+
+    segments: ``(S, 2)`` the first and last sample of each sample's contact regime
+    (:func:`regime_segments`); its stencil stays inside them (where a regime has too few
+    samples, it reaches out). None: one regime."""
     S = len(times)
+    if segments is None:
+        segments = np.tile([0, S - 1], (S, 1))
     d1, d2 = np.zeros((S, S)), np.zeros((S, S))
     for i in range(S):
-        lo = min(max(i - 1, 0), S - 3)
+        first, last = int(segments[i, 0]), int(segments[i, 1])
+        lo = min(max(i - 1, first), last - 2)
+        lo = min(max(lo, 0), S - 3)
         d1[i, lo : lo + 3] = difference_weights(times[lo : lo + 3], times[i], 1)
-        if 0 < i < S - 1:
+        if first < i < last or (0 < i < S - 1 and last - first < 3):
             d2[i, i - 1 : i + 2] = difference_weights(times[i - 1 : i + 2], times[i], 2)
         else:
-            lo = 0 if i == 0 else S - 4
+            lo = min(max(first if i == first else last - 3, 0), S - 4)
             d2[i, lo : lo + 4] = difference_weights(times[lo : lo + 4], times[i], 2)
     return d1, d2
+
+
+def regime_segments(flight_phase: np.ndarray) -> np.ndarray:
+    """``(S, 2)`` first and last sample of each sample's contact regime: a flight runs
+    from its lift-off sample to its touchdown sample; a stance over its samples, the
+    boundary samples included (they are on the ground)."""
+    S = len(flight_phase)
+    segments = np.zeros((S, 2), dtype=np.int64)
+    in_flight = flight_phase >= 0
+    i = 0
+    while i < S:
+        j = i
+        while (
+            j + 1 < S
+            and in_flight[j + 1] == in_flight[i]
+            and (not in_flight[i] or flight_phase[j + 1] == flight_phase[i])
+        ):
+            j += 1
+        first, last = (i - 1, j + 1) if in_flight[i] else (i, j)
+        segments[i : j + 1] = (max(first, 0), min(last, S - 1))
+        i = j + 1
+    return segments
 
 
 def velocity_stencils(
@@ -446,7 +491,7 @@ def grid_fields(spec: JobSpec, times: np.ndarray, control_points: int) -> dict[s
     inside = (times[:, None] > windows[None, :, 0]) & (times[:, None] < windows[None, :, 1])
     flight_phase = np.where(flight & inside.any(axis=1), inside.argmax(axis=1), -1)
     spline = UniformBSpline(control_points, 0.0, float(times[-1]))
-    d1, d2 = difference_matrices(times)
+    d1, d2 = difference_matrices(times, regime_segments(flight_phase))
     nearest = np.abs(times[None, None, :] - windows[:, :, None]).argmin(axis=-1)
     if windows.size and np.abs(times[nearest] - windows).max() > TIME_EPS:
         raise ValueError("the sample times must include every lift-off and touchdown")
@@ -472,7 +517,16 @@ def grid_fields(spec: JobSpec, times: np.ndarray, control_points: int) -> dict[s
     }
 
 
-PER_JOB_FIELDS = ("targets", "facing", "start", "end", "initial", "mean_outside", "key_poses")
+PER_JOB_FIELDS = (
+    "targets",
+    "facing",
+    "start",
+    "end",
+    "initial",
+    "mean_outside",
+    "outside_drift",
+    "key_poses",
+)
 
 
 def stack_problems(problems: list[Problem]) -> Problem:
@@ -499,6 +553,7 @@ def stack_problems(problems: list[Problem]) -> Problem:
         end=cat("end"),
         initial=cat("initial"),
         mean_outside=cat("mean_outside"),
+        outside_drift=cat("outside_drift"),
         key_poses=cat("key_poses"),
     )
 
@@ -577,7 +632,9 @@ def build_problem(db: MotionDatabase, spec: JobSpec) -> Problem:
         initial=float_tensor(initial)[None],
         fixed_mean=spec.solver.fixed_mean,
         knee_limit=tuple(knee_limit(leg, skeleton, motions) for leg in legs),  # type: ignore[arg-type]
-        mean_outside=float_tensor(mean_outside(basis, start, end))[None],
+        mean_outside=float_tensor(outside_part(basis, 0.5 * (start + end)))[None],
+        outside_drift=float_tensor(outside_part(basis, end - start))[None],
+        torque_limits=torque_limits(skeleton, record.convention, spec.character.mass_kg),
         **_key_pose_fields(spec, skeleton, poses, spline),
     )
 
@@ -602,12 +659,12 @@ def _key_pose_fields(
     return {"key_poses": float_tensor(values)[None], "key_spline": float_tensor(rows)}
 
 
-def mean_outside(basis: Basis, start: np.ndarray, end: np.ndarray) -> np.ndarray:
-    """``(n,)`` the part of the mean pose outside the space: that of the average of the
-    start and end poses ``(C,)`` (module doc)."""
-    pose = np.asarray(0.5 * (start + end)[list(basis.channel_index)], dtype=np.float64)
+def outside_part(basis: Basis, pose: np.ndarray) -> np.ndarray:
+    """``(n,)`` the part of the basis channels of ``pose (C,)`` outside the space,
+    ``P pose`` (module doc)."""
+    values = np.asarray(pose[list(basis.channel_index)], dtype=np.float64)
     B = np.asarray(basis.B, dtype=np.float64)
-    outside: np.ndarray = pose - B @ (B.T @ pose)
+    outside: np.ndarray = values - B @ (B.T @ values)
     return outside
 
 
@@ -632,7 +689,8 @@ class Trajectory:
     """The sampled motion of a batch of unknowns.
 
     coefficients: ``(B, S, d)``; q, qd, qdd: ``(B, S, C)`` channels and their finite
-    differences; reach_violation: ``(B, S, 2)`` metres where IK could not reach;
+    differences; reach_excess: ``(B, S, 2)`` metres the IK target is beyond the leg's
+    reach in stance (negative: within it; -1 where the foot is up);
     knee_excess: ``(B, S, 2)`` radians of IK knee flexion beyond the knee limit in stance
     (negative: within it; 0 where the foot is up); velocity_gap: ``(B, F, 2, 3)`` m/s,
     the stance centre of mass's velocity (one-sided differences over stance samples) less
@@ -643,10 +701,15 @@ class Trajectory:
     q: Tensor
     qd: Tensor
     qdd: Tensor
-    reach_violation: Tensor
+    reach_excess: Tensor
     knee_excess: Tensor
     velocity_gap: Tensor
     pitch: Tensor
+
+    @property
+    def reach_violation(self) -> Tensor:
+        """``(B, S, 2)`` metres a stance foot's target is out of reach (zero: reached)."""
+        return self.reach_excess.clamp_min(0.0)
 
 
 def finite_differences(problem: Problem, x: Tensor) -> tuple[Tensor, Tensor]:
@@ -679,6 +742,9 @@ def trajectory(problem: Problem, x: Tensor) -> Trajectory:
     A = M @ u.coefficients  # (B, S, d)
     B_ = torch.tensor(problem.basis.B, dtype=x.dtype)
     Q = u.mean[:, None, :] + A @ B_.T  # (B, S, n)
+    if not problem.fixed_mean:
+        progress = (problem.times / problem.times[-1] - 0.5).to(x.dtype)
+        Q = Q + progress[None, :, None] * problem.outside_drift.to(x.dtype)[:, None, :]
     S, C = problem.samples, problem.skeleton.num_channels
     q = torch.zeros((x.shape[0], S, C), dtype=x.dtype)
     basis = problem.basis
@@ -801,7 +867,7 @@ def _legs_by_ik(
     for side, leg in enumerate(problem.legs):
         down = problem.down[:, side]
         if not bool(down.any()):
-            violations.append(torch.zeros(q.shape[:2], dtype=q.dtype))
+            violations.append(-torch.ones(q.shape[:2], dtype=q.dtype))
             excesses.append(torch.zeros(q.shape[:2], dtype=q.dtype))
             continue
         ankle, R_foot = foot_frames(problem, side, pitch[..., side], q.dtype)
@@ -827,7 +893,7 @@ def _legs_by_ik(
             q = q.index_copy(-1, torch.tensor(idx), blended)
         violations.append(
             torch.where(
-                down[None, :], solution.reach_violation, torch.zeros_like(solution.reach_violation)
+                down[None, :], solution.reach_excess, -torch.ones_like(solution.reach_excess)
             )
         )
         excess = solution.flexion - problem.knee_limit[side]

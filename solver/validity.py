@@ -11,10 +11,19 @@ into the ground.
 Velocities and accelerations come from the frames by second-order central differences
 of the (unwrapped) channels. Residuals are given in percent of body weight ``M g`` for
 forces and of ``M g x 1 m`` for torques.
+
+An acceleration whose stencil spans a change of contact measures neither regime: the
+ground force may fall to nothing at a lift-off, so the acceleration is discontinuous
+there, and such a frame reads part of the push-off as a flight residual (up to 100%).
+Those frames are left out of the per-frame metrics; what could hide there, an impulse,
+is measured directly instead: the centre of mass's velocity just before and just after
+each contact change (one-sided differences of three frames, evaluated at the instant of
+the change) must agree.
 """
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 import numpy as np
@@ -23,6 +32,7 @@ from scipy.signal import butter, filtfilt
 from torch import Tensor
 
 from solver.body import Body
+from solver.differences import difference_weights
 from solver.dynamics import GRAVITY, inverse_dynamics, momentum
 from solver.ground import FootGeometry, foot_geometry, split_ground_wrench
 from solver.motion import Motion
@@ -34,6 +44,9 @@ class ContactSchedule:
     """Which feet are down at each frame: ``down (T, 2)`` bool, left then right."""
 
     down: np.ndarray
+    change_times: tuple[float, ...] | None = None
+    """Seconds of each change of ``down`` between frames, in order, where known (a job
+    spec's phase boundaries); None: halfway between the frames."""
 
     @staticmethod
     def from_phases(phases: list[tuple[int, int, bool, bool]], frames: int) -> ContactSchedule:
@@ -42,6 +55,18 @@ class ContactSchedule:
         for start, stop, left, right in phases:
             down[start:stop] = (left, right)
         return ContactSchedule(down)
+
+    def changes(self) -> np.ndarray:
+        """``(n,)`` the first frame after each change of contact."""
+        return np.flatnonzero((np.diff(self.down.astype(np.int8), axis=0) != 0).any(-1)) + 1
+
+    def spanning(self) -> np.ndarray:
+        """``(T,)`` bool: frames whose acceleration's stencil spans a change of contact
+        (frames ``k - 2 .. k + 2``: :func:`frame_derivatives` differentiates twice)."""
+        out = np.zeros(self.down.shape[0], dtype=bool)
+        for first in self.changes():
+            out[max(first - 2, 0) : first + 2] = True
+        return out
 
 
 @dataclass(frozen=True)
@@ -54,6 +79,7 @@ class ValidityThresholds:
     cop_margin_m: float = -0.03
     sliding_mm: float = 30.0
     penetration_mm: float = 20.0
+    velocity_jump_mps: float = 0.1
     # Used by solver.check, not by ValidityReport.failures: RMS pose error (degrees) at
     # the start, end and key poses; joint torque over its limit, as a fraction of it.
     pose_deg: float = 5.0
@@ -68,8 +94,10 @@ class ValidityReport:
     friction_ratio: largest tangential/normal ground force of a foot in stance;
     pulling_frames: stance frames whose needed normal force is negative; cop_margin_m:
     smallest signed distance of a centre of pressure inside its support polygon
-    (negative: outside); sliding_mm: largest horizontal travel of a foot in one stance;
-    penetration_mm: deepest foot point below the ground.
+    (negative: outside); sliding_mm: largest horizontal travel in one stance of the
+    foot's heel or toe, whichever stays put better;
+    penetration_mm: deepest foot point below the ground; velocity_jump_mps: largest
+    change of the centre of mass's velocity across a contact change (an impulse).
     """
 
     flight_force_pct: float
@@ -79,6 +107,7 @@ class ValidityReport:
     cop_margin_m: float
     sliding_mm: float
     penetration_mm: float
+    velocity_jump_mps: float
 
     def failures(self, limits: ValidityThresholds) -> list[str]:
         """The metrics beyond ``limits``, as sentences."""
@@ -112,6 +141,11 @@ class ValidityReport:
             (
                 self.penetration_mm > limits.penetration_mm,
                 f"a foot sinks {self.penetration_mm:.0f} mm into the ground",
+            ),
+            (
+                self.velocity_jump_mps > limits.velocity_jump_mps,
+                f"the centre of mass's velocity jumps {self.velocity_jump_mps:.2f} m/s at a "
+                "contact change (an impulse)",
             ),
         ]
         return [text for failed, text in checks if failed]
@@ -210,7 +244,8 @@ def validity_metrics(
     # The two frames at each end of the clip hold one-sided differences: left out.
     interior = torch.zeros_like(flight)
     interior[2:-2] = True
-    in_flight = flight & interior & _away_from_changes(schedule.down, guard_frames)
+    measured = interior & ~torch.tensor(schedule.spanning())
+    in_flight = flight & measured & _away_from_changes(schedule.down, guard_frames)
     feet = foot_geometry(body.skeleton)
     rows = [k.joints.index(f.joint) for f in feet]
     centres = _foot_world(feet, k.rotation, k.origin, rows, "centre")
@@ -222,7 +257,7 @@ def validity_metrics(
         ),
         dim=2,
     )
-    stance = down.any(-1) & interior
+    stance = down.any(-1) & measured
     split = split_ground_wrench(
         result.root_force, result.root_torque, k.origin[:, 0], mom.com, centres, down, ground
     )
@@ -235,9 +270,41 @@ def validity_metrics(
         friction_ratio=_max(split.friction_ratio[active & (normal > 0)]),
         pulling_frames=int((active & (normal <= 0)).any(-1).sum()),
         cop_margin_m=-_max(-margin[active & (normal > 0)]),
-        sliding_mm=_sliding(centres, schedule.down) * 1000,
+        sliding_mm=_sliding(points, schedule.down) * 1000,
         penetration_mm=max(0.0, ground - float(points[..., 1].min())) * 1000,
+        velocity_jump_mps=velocity_jump(mom.com, schedule, motion.frame_time),
     )
+
+
+def velocity_jump(com: Tensor, schedule: ContactSchedule, frame_time: float) -> float:
+    """The largest change ``|v+ - v-|`` m/s of the centre of mass ``(T, 3)`` across the
+    schedule's contact changes: its velocity at the instant of each change from the
+    three frames before and the three after (second order, one-sided); changes with
+    fewer frames on a side are left out (``nan`` when none remains)."""
+    T = com.shape[0]
+    times = np.arange(T) * frame_time
+    changes = schedule.changes()
+    instants = (
+        np.asarray(schedule.change_times, dtype=np.float64)
+        if schedule.change_times is not None
+        else times[changes] - 0.5 * frame_time
+    )
+    if len(instants) != len(changes):
+        raise ValueError(
+            f"the schedule has {len(changes)} contact changes but {len(instants)} change times"
+        )
+    worst = float("nan")
+    for first, instant in zip(changes, instants, strict=True):
+        if first < 3 or first + 3 > T:
+            continue
+        before, after = np.arange(first - 3, first), np.arange(first, first + 3)
+        v = [
+            torch.tensor(difference_weights(times[frames], float(instant), 1)) @ com[frames]
+            for frames in (before, after)
+        ]
+        jump = float((v[1] - v[0]).norm())
+        worst = jump if math.isnan(worst) else max(worst, jump)
+    return worst
 
 
 def _away_from_changes(down: np.ndarray, guard: int) -> Tensor:
@@ -253,13 +320,16 @@ def _max(values: Tensor) -> float:
     return float(values.max()) if values.numel() else float("nan")
 
 
-def _sliding(centres: Tensor, down: np.ndarray) -> float:
+def _sliding(points: Tensor, down: np.ndarray) -> float:
+    """Metres: the largest horizontal travel in one stance of the foot point that stays
+    put best, of its heel and toe ``points (T, 2, 2, 3)``: a foot rolling onto its toes
+    before lift-off (or down from them) does not slide."""
     worst = 0.0
     for side in range(2):
         series = down[:, side].astype(np.int8)
         edges = np.flatnonzero(np.diff(np.concatenate(([0], series, [0]))))
         for start, stop in zip(edges[::2], edges[1::2], strict=True):
-            xz = centres[start:stop, side][:, [0, 2]]
-            travel = (xz - xz[:1]).norm(dim=-1).max()
+            xz = points[start:stop, side][..., [0, 2]]  # (n, 2, 2)
+            travel = (xz - xz[:1]).norm(dim=-1).max(dim=0).values.min()
             worst = max(worst, float(travel))
     return worst

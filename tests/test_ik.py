@@ -154,8 +154,8 @@ def test_a_reach_limit_keeps_the_knee_bent_and_smooth(db: MotionDatabase) -> Non
     assert chain.distance_at(0.0) == pytest.approx(chain.reach)
     inside = torch.tensor([longest - 0.05, longest - 4e-3], dtype=torch.float64)
     exact, _ = knee_angle(chain, inside)
-    limited, violation = knee_angle(chain, inside, limit)
-    assert float(violation.abs().max()) == 0.0
+    limited, excess = knee_angle(chain, inside, limit)
+    assert bool((excess <= 0).all())
     extended, _ = knee_angle(chain, torch.tensor(chain.reach, dtype=torch.float64))
     assert float((limited - exact).abs()[0]) < 1e-12
     # 0.02 mm of reach near 3 degrees of flexion is about 1e-3 rad
@@ -168,5 +168,5 @@ def test_a_reach_limit_keeps_the_knee_bent_and_smooth(db: MotionDatabase) -> Non
     flexion = (theta.detach() - extended).abs()
     # (the straight reference itself is 1.4e-6 rad off: acos is clamped at 1 - 1e-12)
     assert float(flexion.min()) > limit.min_flexion - 1e-5
-    expected = (d - (longest - 4e-3)).clamp_min(0.0)
+    expected = d - (longest - 4e-3)
     assert torch.allclose(violation.detach(), expected.detach(), atol=1e-12)

@@ -14,6 +14,7 @@ from solver.database import MotionDatabase
 from solver.dynamics import GRAVITY, center_of_mass
 from solver.kinematics import forward_kinematics
 from solver.problem import (
+    PROBE_STEP,
     build_problem,
     difference_matrices,
     phase_samples,
@@ -54,6 +55,30 @@ def test_differences_on_an_uneven_grid_are_exact_on_quadratics() -> None:
     assert trapezoid_weights(t).sum() == pytest.approx(t[-1])
 
 
+def test_differences_stay_inside_their_contact_regime(db: MotionDatabase, spec: JobSpec) -> None:
+    """No stance sample's stencil reaches a flight sample (the acceleration at a lift-off
+    is the stance motion's), flights' stencils end on the boundary samples, and the
+    velocity at a lift-off or touchdown is taken over the probe samples PROBE_STEP apart."""
+    problem = build_problem(db, spec)
+    flight = problem.flight.numpy()
+    for d in (problem.d1.numpy(), problem.d2.numpy()):
+        assert not (d[~flight][:, flight] != 0).any()
+        inside = problem.flight_phase.numpy() >= 0
+        window = np.zeros_like(flight)
+        lift_off, touchdown = int(problem.lift_off[0]), int(problem.touchdown[0])
+        window[lift_off : touchdown + 1] = True
+        assert not (d[inside][:, ~window] != 0).any()
+    times = problem.times.numpy()
+    for side, stencil in enumerate(problem.velocity_stencil[0].numpy()):
+        steps = np.diff(times[stencil])
+        np.testing.assert_allclose(steps, PROBE_STEP, rtol=1e-6)
+        assert not flight[stencil].any(), side
+    # exact on quadratics inside each regime, the boundary samples included
+    x = 3.0 * times**2 - times
+    np.testing.assert_allclose(problem.d2.numpy() @ x, 6.0, atol=1e-5)
+    np.testing.assert_allclose(problem.d1.numpy() @ x, 6.0 * times - 1.0, atol=1e-8)
+
+
 def test_phase_boundaries_fall_on_samples(spec: JobSpec) -> None:
     times = phase_samples(spec)
     bounds = np.cumsum([0.0, *[p.duration for p in spec.phases]])
@@ -84,7 +109,8 @@ def test_contacts_hold_where_ik_reaches(db: MotionDatabase, spec: JobSpec) -> No
 def test_problem_layout(db: MotionDatabase, spec: JobSpec) -> None:
     problem = build_problem(db, spec)
     steps = [max(round(p.duration * 15.0), 2 if p.is_flight else 1) for p in spec.phases]
-    assert problem.samples == sum(steps) + 1
+    # two probe samples on the stance side of the lift-off and of the touchdown
+    assert problem.samples == sum(steps) + 1 + 4
     assert (
         problem.num_unknowns
         == problem.initial.shape[1]
@@ -239,26 +265,37 @@ def test_stance_knees_have_a_limit_from_the_basis(db: MotionDatabase, spec: JobS
     assert cons.ineq_families.count("knee_limit") == 2 * problem.samples
 
 
-def test_the_mean_outside_the_space_comes_from_the_start_and_end_poses(
+def test_the_mean_outside_the_space_moves_from_the_start_pose_to_the_end_pose(
     db: MotionDatabase, spec: JobSpec
 ) -> None:
-    """``Qm = P Q_pose + B m``: outside the space the mean is the average pose's, so the
-    reconstructed start and end poses differ from the spec's only by what one mean
-    cannot give both; inside, it is the unknown ``m``."""
+    """``Qm(t) = P Q_pose(t) + B m``: outside the space the mean goes linearly from the
+    start pose's part to the end pose's, so with the coefficients at the poses'
+    projections (the pose constraints) the start and end poses hold in the full space;
+    inside, the mean is the unknown ``m``."""
+    from solver.constraints import pose_constraints
     from solver.problem import split_unknowns
 
     problem = build_problem(db, spec)
     B = torch.tensor(problem.basis.B)
     index = list(problem.basis.channel_index)
-    average = 0.5 * (problem.start + problem.end)[0, index]
     mean = split_unknowns(problem, problem.initial).mean[0]
-    outside = mean - B @ (B.T @ mean)
-    assert torch.allclose(outside, average - B @ (B.T @ average), atol=1e-12)
     assert torch.allclose(B.T @ mean, torch.tensor(problem.basis.mean) @ B, atol=1e-12)
-    start = mean + B @ (B.T @ (problem.start[0, index] - mean))
-    half_gap = 0.5 * (problem.start - problem.end)[0, index]
-    expected = half_gap - B @ (B.T @ half_gap)
-    assert torch.allclose(problem.start[0, index] - start, expected, atol=1e-10)
+    motion = trajectory(problem, problem.initial)
+    values, _ = pose_constraints(problem, problem.initial, motion)
+    assert values.abs().max() < 1e-9  # the initial guess starts and ends on the poses
+    legs = {
+        c
+        for leg in problem.legs
+        for joint in (leg.hip, leg.knee, leg.ankle)
+        for c in problem.skeleton.rotation_channel_indices(joint)
+    }
+    free = [k for k, c in enumerate(index) if c not in legs]  # not driven by IK
+    for sample, pose in ((0, problem.start), (-1, problem.end)):
+        reached = motion.q[0, sample, index][free]
+        assert torch.allclose(reached, pose[0, index][free], atol=1e-8)
+    # halfway through, the mean's outside part is the average pose's
+    average = 0.5 * (problem.start + problem.end)[0, index]
+    assert torch.allclose(problem.mean_outside[0], average - B @ (B.T @ average), atol=1e-12)
 
 
 def test_objective_torques_carry_the_ground_reaction_as_check_does(
@@ -356,8 +393,9 @@ def test_a_batched_solve_equals_the_jobs_solved_one_by_one(
     db: MotionDatabase, spec: JobSpec
 ) -> None:
     """Fixed iteration counts, no time limit in play: the same unknowns to round-off
-    (1e-11 after 5 iterations per stage; the problem's stiffness and the pitch bounds'
-    projection amplify the batched reductions' other summation order to 1e-6 by 8)."""
+    (1e-7 after 5 iterations per stage: the stiffness of the probe samples' 1.7 ms
+    differences and the pitch bounds' projection amplify the batched reductions' other
+    summation order)."""
     from solver.synthesis import solve_batch
 
     short = spec.model_copy(update={"solver": spec.solver.model_copy(update={"max_iterations": 5})})
@@ -370,7 +408,7 @@ def test_a_batched_solve_equals_the_jobs_solved_one_by_one(
         (alone,) = solve_batch([problem])
         assert [s.iterations for s in batched.stages] == [s.iterations for s in alone.stages]
         gap = float((batched.unknowns - alone.unknowns).abs().max())
-        assert gap < 1e-8, gap
+        assert gap < 1e-6, gap
         assert batched.stages[-1].status == alone.stages[-1].status == "max_iterations"
 
 

@@ -80,3 +80,49 @@ def test_schedule_shape_is_checked(db: MotionDatabase) -> None:
     body = build_body(motion.skeleton, "cgspeed-daz")
     with pytest.raises(ValueError, match=r"schedule\.down"):
         validity_metrics(motion, body, ContactSchedule(np.zeros((3, 2), dtype=bool)))
+
+
+def push_off_motion(db: MotionDatabase, kick: float):
+    """A rigid pose pushed up at 1 g for 20.5 frames, then ballistic with its take-off
+    velocity plus ``kick`` m/s: the acceleration jumps at the change of contact, the
+    velocity by ``kick``."""
+    g = -GRAVITY[1]
+    dt = 1.0 / 120.0
+    t0 = 20.5 * dt
+
+    def root_y(t):
+        stance = 0.5 * g * t * t
+        tau = t - t0
+        flight = 0.5 * g * t0 * t0 + (g * t0 + kick) * tau - 0.5 * g * tau * tau
+        return np.where(t < t0, stance, flight)
+
+    motion, _ = frozen_pose_motion(db, "13_11", 60, root_y)
+    down = np.zeros((60, 2), dtype=bool)
+    down[:21] = True
+    return motion, ContactSchedule(down, change_times=(t0,))
+
+
+def test_a_push_off_is_valid_on_both_sides_of_the_lift_off(db: MotionDatabase) -> None:
+    """The frames whose acceleration's stencil spans the lift-off are left out: they
+    would read part of the push-off as a flight residual of up to 100%."""
+    motion, schedule = push_off_motion(db, kick=0.0)
+    body = build_body(motion.skeleton, "cgspeed-daz")
+    report = validity_metrics(motion, body, schedule)
+    assert report.flight_force_pct < 1e-6
+    assert report.velocity_jump_mps < 1e-9
+    assert report.pulling_frames == 0
+    assert report.friction_ratio < 1e-9
+    assert not report.failures(ValidityThresholds(penetration_mm=1e9))
+    assert list(np.flatnonzero(schedule.spanning())) == [19, 20, 21, 22]
+
+
+def test_an_impulse_at_lift_off_is_measured(db: MotionDatabase) -> None:
+    motion, schedule = push_off_motion(db, kick=0.3)
+    body = build_body(motion.skeleton, "cgspeed-daz")
+    report = validity_metrics(motion, body, schedule)
+    assert report.velocity_jump_mps == pytest.approx(0.3, abs=1e-9)
+    assert report.flight_force_pct < 1e-6
+    assert any("impulse" in text for text in report.failures(ValidityThresholds()))
+    # without the instant of the change, halfway between the frames: the same here
+    halfway = validity_metrics(motion, body, ContactSchedule(schedule.down))
+    assert halfway.velocity_jump_mps == pytest.approx(0.3, abs=1e-9)
