@@ -3,15 +3,20 @@
 A motion is sampled on a uniform grid of ``S`` times over its phases. Its unknowns, per
 job, are the B-spline control points of
 
-* the PCA coefficients ``A(t)`` (``K x d``), with ``Q(t) = Qm + B A(t)`` (Equation 1),
-* the mean pose ``Qm`` inside the space (``d``: ``Qm(t) = P Q_pose(t) + B m``, held at
-  the basis mean when the spec asks), where ``P = I - B B^T`` and ``Q_pose(t)`` moves
+* the pose's coordinates in the space ``C(t) = m + A(t)`` (``K x d``), with the PCA
+  coefficients ``A(t)`` and ``Q(t) = Qm + B A(t)`` (Equation 1), where
+* the mean pose ``Qm`` is not an unknown (``Qm(t) = P Q_pose(t) + B m``, held at the
+  basis mean when the spec asks), where ``P = I - B B^T`` and ``Q_pose(t)`` moves
   linearly in time from the start pose to the end pose: the mean's part outside the
   space reaches no objective term but the small torque one and drifts when unknown (52
   degrees off the start and end poses in a long solve), one constant mean misses one of
   the two poses by half their difference outside the space (8 degrees RMS on a forward
   jump), and this one meets both in the full space where the pose constraints of
-  Section 4.3 hold inside it; it has no acceleration,
+  Section 4.3 hold inside it; it has no acceleration. Inside the space only the prior
+  (Equation 8) sees ``m``: the motion is the same for ``(m + e, A - e)``. So ``m`` is
+  solved in closed form, the time average of the coordinates ``C(t)`` (the prior's
+  minimizer over ``m``): the same optimum as with ``m`` unknown, without the seven
+  directions of nearly zero curvature that stalled L-BFGS,
 * the root position ``p(t)`` (``K x 3``),
 * the knee swivel of each leg ``P(t)`` (``K x 2``, Section 4.2).
 
@@ -203,7 +208,6 @@ class Problem:
         K = self.control_points
         return {
             "coefficients": K * self.d,
-            "mean": 0 if self.fixed_mean else self.d,
             "root": K * 3,
             "swivel": K * 2,
             "pitch": K * 2,
@@ -216,9 +220,10 @@ class Problem:
 
 @dataclass(frozen=True)
 class Unknowns:
-    """The unknown vector split into its blocks, batched: coefficients ``(B, K, d)``,
-    mean ``(B, n)``, root ``(B, K, 3)``, swivel ``(B, K, 2)``, pitch ``(B, K, 2)`` (the
-    feet's heel lift about the toe, radians, >= 0: :func:`lower_bounds`)."""
+    """The unknown vector split into its blocks, batched: coefficients ``(B, K, d)`` (the
+    control points of ``A(t)``), mean ``(B, n)`` (``Qm`` halfway through the motion),
+    root ``(B, K, 3)``, swivel ``(B, K, 2)``, pitch ``(B, K, 2)`` (the feet's heel lift
+    about the toe, radians, >= 0: :func:`lower_bounds`)."""
 
     coefficients: Tensor
     mean: Tensor
@@ -228,23 +233,38 @@ class Unknowns:
 
 
 def split_unknowns(problem: Problem, x: Tensor) -> Unknowns:
-    """``x: (B, N)`` -> :class:`Unknowns`."""
+    """``x: (B, N)`` -> :class:`Unknowns`.
+
+    With the mean unknown, the coefficient block holds the control points of the pose's
+    coordinates in the space ``C(t) = m + A(t)`` and the mean's part ``m`` is their
+    time average (the module doc says why)."""
     sizes = problem.sizes()
     parts = dict(zip(sizes, torch.split(x, list(sizes.values()), dim=-1), strict=True))
     B, K = x.shape[0], problem.control_points
-    mean = (
-        torch.tensor(problem.basis.mean, dtype=x.dtype).expand(B, -1)
-        if problem.fixed_mean
-        else problem.mean_outside.to(x.dtype)
-        + parts["mean"] @ torch.tensor(problem.basis.B, dtype=x.dtype).T
-    )
+    coefficients = parts["coefficients"].reshape(B, K, problem.d)
+    if problem.fixed_mean:
+        mean = torch.tensor(problem.basis.mean, dtype=x.dtype).expand(B, -1)
+    else:
+        average = time_average(problem).to(x.dtype) @ coefficients  # (B, d)
+        coefficients = coefficients - average[:, None, :]
+        mean = (
+            problem.mean_outside.to(x.dtype)
+            + average @ torch.tensor(problem.basis.B, dtype=x.dtype).T
+        )
     return Unknowns(
-        coefficients=parts["coefficients"].reshape(B, K, problem.d),
+        coefficients=coefficients,
         mean=mean,
         root=parts["root"].reshape(B, K, 3),
         swivel=parts["swivel"].reshape(B, K, 2),
         pitch=parts["pitch"].reshape(B, K, 2),
     )
+
+
+def time_average(problem: Problem) -> Tensor:
+    """``(K,)`` weights of the spline's control points in its average over the motion
+    (the trapezoid rule on the samples), summing to 1."""
+    weights = problem.quadrature @ problem.spline
+    return weights / weights.sum()
 
 
 def lower_bounds(problem: Problem) -> Tensor:
@@ -365,14 +385,13 @@ def _initial_guess(
     """Section 5: the parameters of the start and end poses, linearly interpolated."""
     index = list(basis.channel_index)
     a0, a1 = basis.project(start[index]), basis.project(end[index])
+    if not fixed_mean:  # the coordinates C = m + A, about the basis mean at first
+        a0, a1 = a0 + basis.mean @ basis.B, a1 + basis.mean @ basis.B
     w = (times / times[-1])[:, None]
     coefficients = spline.fit(times, (1 - w) * a0 + w * a1)
     root = spline.fit(times, (1 - w) * start[:3] + w * end[:3])
     swivel = spline.fit(times, (1 - w) * swivels[0] + w * swivels[1])
-    parts = [coefficients.ravel()]
-    if not fixed_mean:
-        parts.append(basis.mean @ basis.B)
-    parts += [root.ravel(), swivel.ravel(), np.zeros(2 * spline.K)]
+    parts = [coefficients.ravel(), root.ravel(), swivel.ravel(), np.zeros(2 * spline.K)]
     return np.concatenate(parts)
 
 

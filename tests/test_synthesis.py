@@ -7,6 +7,7 @@ import math
 import numpy as np
 import pytest
 import torch
+from torch import Tensor
 
 from schemas.spec import BasisChoice, JobSpec
 from solver.bvh import format_bvh, parse_bvh
@@ -114,7 +115,7 @@ def test_problem_layout(db: MotionDatabase, spec: JobSpec) -> None:
     assert (
         problem.num_unknowns
         == problem.initial.shape[1]
-        == 10 * problem.d + problem.d + 10 * 3 + 10 * 2 + 10 * 2
+        == 10 * problem.d + 10 * 3 + 10 * 2 + 10 * 2
     )
     assert problem.flights == 1
     assert bool(problem.flight.any()) and bool(problem.down.all(-1).any())
@@ -279,7 +280,12 @@ def test_the_mean_outside_the_space_moves_from_the_start_pose_to_the_end_pose(
     B = torch.tensor(problem.basis.B)
     index = list(problem.basis.channel_index)
     mean = split_unknowns(problem, problem.initial).mean[0]
-    assert torch.allclose(B.T @ mean, torch.tensor(problem.basis.mean) @ B, atol=1e-12)
+    # inside the space, the mean is the time average of the pose's coordinates
+    coordinates = problem.spline @ problem.initial[0, : problem.control_points * problem.d].reshape(
+        problem.control_points, problem.d
+    )
+    average = (problem.quadrature @ coordinates) / problem.quadrature.sum()
+    assert torch.allclose(B.T @ mean, average, atol=1e-12)
     motion = trajectory(problem, problem.initial)
     values, _ = pose_constraints(problem, problem.initial, motion)
     assert values.abs().max() < 1e-9  # the initial guess starts and ends on the poses
@@ -296,6 +302,35 @@ def test_the_mean_outside_the_space_moves_from_the_start_pose_to_the_end_pose(
     # halfway through, the mean's outside part is the average pose's
     average = 0.5 * (problem.start + problem.end)[0, index]
     assert torch.allclose(problem.mean_outside[0], average - B @ (B.T @ average), atol=1e-12)
+
+
+def test_the_mean_inside_the_space_minimizes_the_prior(db: MotionDatabase, spec: JobSpec) -> None:
+    """Equation 8 with the mean solved in closed form is the paper's prior at its best
+    mean: along any shift ``e`` of the mean (and ``-e`` of the coefficients, which leaves
+    the motion as it is) the prior is a parabola with its minimum at zero shift."""
+    from solver.objective import evaluate_dynamics, objective_terms
+
+    problem = build_problem(db, spec)
+    generator = torch.Generator().manual_seed(3)
+    x = problem.initial + 0.05 * torch.randn(
+        problem.num_unknowns, generator=generator, dtype=torch.float64
+    )
+    motion = trajectory(problem, x)
+    prior = objective_terms(problem, motion, evaluate_dynamics(problem, motion)).prior
+    A = motion.coefficients[0]  # (S, d)
+    variances = torch.tensor(problem.basis.eigenvalues[: problem.d])
+    dt = problem.quadrature
+
+    def shifted_prior(s: float, e: Tensor) -> float:
+        return float(((((A - s * e) ** 2) / variances).sum(-1) * dt).sum())
+
+    assert shifted_prior(0.0, torch.zeros(problem.d)) == pytest.approx(float(prior[0]), rel=1e-12)
+    for _ in range(3):
+        e = torch.randn(problem.d, generator=generator, dtype=torch.float64)
+        h = 1e-3
+        slope = (shifted_prior(h, e) - shifted_prior(-h, e)) / (2 * h)
+        assert abs(slope) < 1e-9 * shifted_prior(0.0, e)
+        assert shifted_prior(0.5, e) > shifted_prior(0.0, e)
 
 
 def test_objective_torques_carry_the_ground_reaction_as_check_does(
