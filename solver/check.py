@@ -31,7 +31,7 @@ from schemas.spec import JobSpec, PoseRef
 from solver.body import Body
 from solver.database import ClipNotFoundError, MotionDatabase, find_convention
 from solver.dynamics import InverseDynamicsResult, inverse_dynamics, momentum
-from solver.ground import FootWrenches, foot_geometry, split_ground_wrench
+from solver.ground import FootWrenches, foot_geometry, lifted_support, split_ground_wrench
 from solver.limits import JointRole, TorqueLimits, torque_limits
 from solver.motion import Motion
 from solver.pca import channel_name, nearest_branch, select_channels
@@ -258,11 +258,8 @@ def ground_wrenches(
     between the feet down (Ko and Badler), zero for feet in the air."""
     k = result.kinematics
     feet = foot_geometry(body.skeleton)
-    centres = []
-    for foot in feet:
-        row = k.joints.index(foot.joint)
-        local = torch.tensor(foot.centre, dtype=torch.float64)
-        centres.append(k.origin[:, row] + (k.rotation[:, row] @ local[:, None])[..., 0])
+    rows = [k.joints.index(foot.joint) for foot in feet]
+    centres, _, _ = lifted_support(feet, k.rotation[:, rows], k.origin[:, rows])
     com = momentum(body, k).com
     down = torch.tensor(schedule.down)
     return split_ground_wrench(
@@ -270,7 +267,7 @@ def ground_wrenches(
         result.root_torque,
         k.origin[:, 0],
         com,
-        torch.stack(centres, dim=1),
+        centres,
         down,
         ground,
     )

@@ -1,7 +1,8 @@
 """Constraints of the paper's Section 4.3, batched: ``c_E(x) = 0`` and ``c_I(x) <= 0``.
 
 User constraints: start and end poses, projected into the space (``A(0)`` and ``A(T)``
-equal the projections of the poses, the root at their positions), contacts (met
+equal the projections of the poses, the root at their positions, the knee swivels and
+heel lifts the poses'), contacts (met
 exactly by IK; what IK cannot reach is an inequality), the peak height of the centre of
 mass in flight, the centre of mass's velocity continuous at lift-off and touchdown (its
 position is, by construction). Physics: in flight the root's residual torque about the
@@ -46,17 +47,24 @@ def _pose_coefficients(problem: Problem, mean: Tensor, pose: Tensor) -> Tensor:
 
 def pose_constraints(problem: Problem, x: Tensor, motion: Trajectory) -> tuple[Tensor, list[str]]:
     u = split_unknowns(problem, x)
+    M = problem.spline.to(x.dtype)
+    legs = torch.cat((u.swivel, u.pitch), dim=-1)  # (B, K, 4)
+    ends = problem.end_legs.to(x.dtype)
     parts = [
         motion.coefficients[:, 0] - _pose_coefficients(problem, u.mean, problem.start),
         motion.coefficients[:, -1] - _pose_coefficients(problem, u.mean, problem.end),
         motion.q[:, 0, :3] - problem.start[:, :3],
         motion.q[:, -1, :3] - problem.end[:, :3],
+        M[0] @ legs - ends[:, 0],
+        M[-1] @ legs - ends[:, 1],
     ]
     names = (
         ["start_pose"] * problem.d
         + ["end_pose"] * problem.d
         + ["start_root"] * 3
         + ["end_root"] * 3
+        + ["start_pose"] * 4
+        + ["end_pose"] * 4
     )
     return torch.cat(parts, dim=-1), names
 
@@ -175,16 +183,23 @@ def _edge_margins(  # type: ignore[no-untyped-def]
     return torch.stack(out, dim=-2)
 
 
+# The solve holds joint torques to this fraction of their limits: a landing's knee torque
+# peaks between the 30 Hz samples (254 N m at 120 fps where the samples on either side
+# held 220 and the 240 N m limit).
+TORQUE_MARGIN = 0.9
+
+
 def torque_constraints(
     problem: Problem, dynamics: InverseDynamicsResult, ground: StanceGround
 ) -> tuple[Tensor, list[str]]:
-    """``|tau_j|^2 / limit_j^2 - 1 <= 0`` at every sample for every limited joint, with
-    the ground's reaction on the feet (the torques of Equation 6): ``(B, S L)``."""
+    """``|tau_j|^2 / (m L_j)^2 - 1 <= 0`` at every sample for every limited joint, with
+    the ground's reaction on the feet (the torques of Equation 6), ``m`` the
+    :data:`TORQUE_MARGIN`: ``(B, S L)``."""
     limits = problem.torque_limits
     joints = list(dynamics_layout(problem.body).joints)[1:]
     columns = [joints.index(j) for j in limits.joints]
     torque = actuated_torques(problem, dynamics, ground.wrenches)[..., columns, :]
-    bound = torch.tensor(limits.limits, dtype=torque.dtype)
+    bound = TORQUE_MARGIN * torch.tensor(limits.limits, dtype=torque.dtype)
     excess = (torque / bound[:, None]).pow(2).sum(-1) - 1.0  # (B, S, L)
     return excess.flatten(1), ["torque_limit"] * excess[0].numel()
 

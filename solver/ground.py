@@ -189,3 +189,32 @@ def heel_lift_support(foot: FootGeometry, pitch: Tensor) -> tuple[Tensor, Tensor
     heel_side = polygon[[0, 1]] + share[..., None] * toward
     corners = torch.cat((heel_side, polygon[[2, 3]].expand(*pitch.shape, 2, 3)), dim=-2)
     return centre, corners
+
+
+def foot_pitch(feet: tuple[FootGeometry, FootGeometry], rotation: Tensor, origin: Tensor) -> Tensor:
+    """``(..., 2)`` radians each foot's heel is lifted above its toe (zero for a flat foot
+    or one whose toe is the higher), from the ankles' world rotations ``(..., 2, 3, 3)``
+    and origins ``(..., 2, 3)``."""
+    dtype = rotation.dtype
+    heel = torch.stack([torch.tensor(f.heel, dtype=dtype) for f in feet])  # (2, 3)
+    toe = torch.stack([torch.tensor(f.toe, dtype=dtype) for f in feet])
+    rise = (rotation @ (heel - toe)[..., None])[..., 0]  # (..., 2, 3)
+    run = rise[..., [0, 2]].norm(dim=-1)
+    return torch.atan2(rise[..., 1], run).clamp_min(0.0)
+
+
+def lifted_support(
+    feet: tuple[FootGeometry, FootGeometry], rotation: Tensor, origin: Tensor
+) -> tuple[Tensor, Tensor, Tensor]:
+    """World support centres ``(..., 2, 3)``, support polygons ``(..., 2, 4, 3)`` and heel
+    lifts ``(..., 2)`` of the feet with ankle rotations ``(..., 2, 3, 3)`` and origins
+    ``(..., 2, 3)``: :func:`heel_lift_support` at each foot's :func:`foot_pitch`, as the
+    solver models a foot rolling onto its toes."""
+    pitch = foot_pitch(feet, rotation, origin)
+    centres, corners = [], []
+    for side, foot in enumerate(feet):
+        centre, polygon = heel_lift_support(foot, pitch[..., side])
+        R, x = rotation[..., side, :, :], origin[..., side, :]
+        centres.append(x + (R @ centre[..., None])[..., 0])
+        corners.append(x[..., None, :] + (R[..., None, :, :] @ polygon[..., None])[..., 0])
+    return torch.stack(centres, dim=-2), torch.stack(corners, dim=-3), pitch

@@ -65,7 +65,7 @@ from solver.check import PoseSource, database_poses, resolve_pose
 from solver.database import MotionDatabase
 from solver.differences import TIME_EPS, difference_weights
 from solver.dynamics import GRAVITY, center_of_mass
-from solver.ground import FootGeometry, foot_geometry
+from solver.ground import FootGeometry, foot_geometry, foot_pitch
 from solver.ik import (
     LegChain,
     ReachLimit,
@@ -132,7 +132,9 @@ class Problem:
     blend_index, blend_weight: ``(S, 2)`` each sample's nearest stance sample of each
     foot and the weight of that stance's IK correction there (1 in stance, fading over
     :data:`BLEND_TIME` in the air); start, end: ``(B', C)`` channels of the start and end
-    poses (metres, radians); initial: ``(B', N)`` the initial guesses; knee_limit: radians
+    poses (metres, radians); end_legs: ``(B', 2, 4)`` the start and end poses' knee
+    swivels and heel lifts (left, right); initial: ``(B', N)`` the initial guesses;
+    knee_limit: radians
     of each knee's largest stance flexion; mean_outside: ``(B', n)`` the mean pose outside
     the space halfway through the motion, outside_drift: ``(B', n)`` its change from the
     start to the end (module doc); torque_limits: the limited joints and their limits;
@@ -172,6 +174,7 @@ class Problem:
     initial: Tensor
     fixed_mean: bool
     knee_limit: tuple[float, float]
+    end_legs: Tensor
     mean_outside: Tensor
     outside_drift: Tensor
     torque_limits: TorqueLimits
@@ -296,8 +299,8 @@ def phase_bounds(spec: JobSpec) -> np.ndarray:
 def phase_samples(spec: JobSpec) -> np.ndarray:
     """Sample times ``(S,)``: every phase divided evenly at about ``spec.solver.sample_fps``
     (a flight into at least two steps, so it has an inner sample), boundaries included,
-    and the probe samples :data:`PROBE_STEP` and twice that on the stance side of every
-    lift-off and touchdown (module doc)."""
+    and on the stance side of every lift-off and touchdown the probe samples
+    :data:`PROBE_STEP` and twice that away (module doc)."""
     bounds = phase_bounds(spec)
     pieces = [np.zeros(1)]
     for i, (phase, t0, t1) in enumerate(zip(spec.phases, bounds[:-1], bounds[1:], strict=True)):
@@ -306,10 +309,11 @@ def phase_samples(spec: JobSpec) -> np.ndarray:
         if phase.is_flight:
             continue
         probes = PROBE_STEP * np.array([1.0, 2.0])
+        probes = probes[probes < 0.5 * (t1 - t0)]
         if i > 0 and spec.phases[i - 1].is_flight:
-            pieces.append(t0 + probes[probes < 0.5 * (t1 - t0)])
+            pieces.append(t0 + probes)
         if i + 1 < len(spec.phases) and spec.phases[i + 1].is_flight:
-            pieces.append(t1 - probes[probes < 0.5 * (t1 - t0)])
+            pieces.append(t1 - probes)
     times = np.unique(np.concatenate(pieces))
     if len(times) < 4:
         times = np.linspace(0.0, bounds[-1], 4)
@@ -379,10 +383,11 @@ def _initial_guess(
     times: np.ndarray,
     start: np.ndarray,
     end: np.ndarray,
-    swivels: np.ndarray,
+    legs: np.ndarray,
     fixed_mean: bool,
 ) -> np.ndarray:
-    """Section 5: the parameters of the start and end poses, linearly interpolated."""
+    """Section 5: the parameters of the start and end poses, linearly interpolated;
+    ``legs (2, 4)``: their knee swivels and heel lifts (:func:`pose_leg_parameters`)."""
     index = list(basis.channel_index)
     a0, a1 = basis.project(start[index]), basis.project(end[index])
     if not fixed_mean:  # the coordinates C = m + A, about the basis mean at first
@@ -390,9 +395,19 @@ def _initial_guess(
     w = (times / times[-1])[:, None]
     coefficients = spline.fit(times, (1 - w) * a0 + w * a1)
     root = spline.fit(times, (1 - w) * start[:3] + w * end[:3])
-    swivel = spline.fit(times, (1 - w) * swivels[0] + w * swivels[1])
-    parts = [coefficients.ravel(), root.ravel(), swivel.ravel(), np.zeros(2 * spline.K)]
+    swivel = spline.fit(times, (1 - w) * legs[0, :2] + w * legs[1, :2])
+    pitch = spline.fit(times, (1 - w) * legs[0, 2:] + w * legs[1, 2:]).clip(min=0.0)
+    parts = [coefficients.ravel(), root.ravel(), swivel.ravel(), pitch.ravel()]
     return np.concatenate(parts)
+
+
+def pose_pitches(
+    skeleton: Skeleton, feet: tuple[FootGeometry, FootGeometry], pose: np.ndarray
+) -> np.ndarray:
+    """``(2,)`` radians each foot's heel is lifted in a full pose ``(C,)``."""
+    fk = forward_kinematics(skeleton, torch.tensor(pose, dtype=torch.float64))
+    rows = [f.joint for f in feet]
+    return foot_pitch(feet, fk.rotation[rows], fk.position[rows]).numpy()
 
 
 def pose_swivels(
@@ -542,6 +557,7 @@ PER_JOB_FIELDS = (
     "start",
     "end",
     "initial",
+    "end_legs",
     "mean_outside",
     "outside_drift",
     "key_poses",
@@ -571,6 +587,7 @@ def stack_problems(problems: list[Problem]) -> Problem:
         start=cat("start"),
         end=cat("end"),
         initial=cat("initial"),
+        end_legs=cat("end_legs"),
         mean_outside=cat("mean_outside"),
         outside_drift=cat("outside_drift"),
         key_poses=cat("key_poses"),
@@ -636,14 +653,23 @@ def build_problem(db: MotionDatabase, spec: JobSpec) -> Problem:
         leg_chain(skeleton, side, knee_axis=snap_axis(estimate_hinge_axis(motions, chain.knee)))
         for side, chain in zip(SIDES, probe, strict=True)
     )
-    swivels = np.stack([pose_swivels(skeleton, legs, start), pose_swivels(skeleton, legs, end)])  # type: ignore[arg-type]
-    initial = _initial_guess(basis, spline, times, start, end, swivels, spec.solver.fixed_mean)
+    feet = foot_geometry(skeleton)
+    leg_parameters = np.stack(
+        [
+            np.concatenate((pose_swivels(skeleton, legs, pose), pose_pitches(skeleton, feet, pose)))  # type: ignore[arg-type]
+            for pose in (start, end)
+        ]
+    )
+    initial = _initial_guess(
+        basis, spline, times, start, end, leg_parameters, spec.solver.fixed_mean
+    )
     return Problem(
         spec=spec,
         skeleton=skeleton,
         body=body,
         basis=basis,
-        feet=foot_geometry(skeleton),
+        feet=feet,
+        end_legs=float_tensor(leg_parameters)[None],
         legs=legs,  # type: ignore[arg-type]
         **grid,
         start=float_tensor(start)[None],

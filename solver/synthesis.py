@@ -41,6 +41,13 @@ from solver.problem import (
     with_times,
 )
 
+# The augmented Lagrangian's first penalty on the (objective-scaled) problem. At the
+# optimizer's default of 10 the multipliers of the lift-off constraints (reach, jump
+# height) grow by too little per subproblem: stage 1 of the 2 s jump stalled at 3e-2
+# violation after 2000 iterations; from 1e3 it was at 5e-4, from 1e4 feasible (5e-5)
+# after 3000 but at a higher objective.
+INITIAL_PENALTY = 1e3
+
 
 @dataclass(frozen=True)
 class StageReport:
@@ -270,6 +277,7 @@ def solve_batch(
             tolerance_feasibility=solver.feasibility_tolerance,
             tolerance_stationarity=solver.optimality_tolerance,
             scale_constraints=False,
+            initial_penalty=INITIAL_PENALTY,
             should_stop=stops,
         )
         on_progress = None if callback is None else _progress_callback(callback, stage, stages)

@@ -34,7 +34,7 @@ from torch import Tensor
 from solver.body import Body
 from solver.differences import difference_weights
 from solver.dynamics import GRAVITY, inverse_dynamics, momentum
-from solver.ground import FootGeometry, foot_geometry, split_ground_wrench
+from solver.ground import FootGeometry, foot_geometry, lifted_support, split_ground_wrench
 from solver.motion import Motion
 from solver.preprocess import unwrap_channels
 
@@ -248,8 +248,7 @@ def validity_metrics(
     in_flight = flight & measured & _away_from_changes(schedule.down, guard_frames)
     feet = foot_geometry(body.skeleton)
     rows = [k.joints.index(f.joint) for f in feet]
-    centres = _foot_world(feet, k.rotation, k.origin, rows, "centre")
-    corners = _foot_world(feet, k.rotation, k.origin, rows, "polygon")
+    centres, corners, _ = lifted_support(feet, k.rotation[:, rows], k.origin[:, rows])
     points = torch.stack(
         (
             _foot_world(feet, k.rotation, k.origin, rows, "heel"),

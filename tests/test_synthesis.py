@@ -89,9 +89,12 @@ def test_phase_boundaries_fall_on_samples(spec: JobSpec) -> None:
 
 
 def test_contacts_hold_where_ik_reaches(db: MotionDatabase, spec: JobSpec) -> None:
-    """Within 0.02 x the reach limit's softness (solver.ik.ReachLimit) of the targets."""
+    """Within 0.02 x the reach limit's softness (solver.ik.ReachLimit) of the targets
+    (flat feet: a lifted heel raises the support centre above the target)."""
     problem = build_problem(db, spec)
-    motion = trajectory(problem, problem.initial)
+    flat = problem.initial.clone()
+    flat[:, -2 * problem.control_points :] = 0.0  # the heel lifts, last of the unknowns
+    motion = trajectory(problem, flat)
     fk = forward_kinematics(problem.skeleton, motion.q[0])
     checked = 0
     for side, foot in enumerate(problem.feet):
@@ -494,8 +497,9 @@ def test_key_poses_constrain_the_coefficients_at_their_times(
 def test_a_lifted_heel_keeps_the_toe_on_its_target(db: MotionDatabase, spec: JobSpec) -> None:
     """With the heels lifted 20 degrees (the pitch block), wherever IK reaches: the toe
     stays where the flat foot's toe was, the heel rises |toe - heel| sin(20 deg) above
-    it, and the support centre moves toward the toe."""
-    from solver.ground import heel_lift_support
+    it, the support centre moves toward the toe, and the heel lift read back from the
+    frames (as ``lowdim check`` does) is the 20 degrees."""
+    from solver.ground import foot_pitch, heel_lift_support
     from solver.problem import lower_bounds, split_unknowns
 
     problem = build_problem(db, spec)
@@ -523,6 +527,9 @@ def test_a_lifted_heel_keeps_the_toe_on_its_target(db: MotionDatabase, spec: Job
             heel[ok, 1] - toe[ok, 1], torch.full_like(heel[ok, 1], rise), atol=5e-5
         )
         checked += int(ok.sum())
+        rows = [f.joint for f in problem.feet]
+        read = foot_pitch(problem.feet, fk.rotation[:, rows], fk.position[:, rows])[:, side]
+        assert torch.allclose(read[ok], torch.full_like(read[ok], math.radians(20.0)), atol=1e-9)
         centre, corners = heel_lift_support(foot, torch.tensor([0.0, math.radians(20.0)]))
         assert np.allclose(centre[0].numpy(), foot.centre)
         assert np.allclose(corners[0].numpy(), foot.polygon)
