@@ -142,7 +142,11 @@ class SolverOptions(_Model):
 
     control_points: int = Field(default=16, ge=4, le=200, description="K of the B-splines")
     sample_fps: float = Field(
-        default=30.0, gt=0, le=240, description="rate of the constraint samples"
+        default=60.0,
+        gt=0,
+        le=240,
+        description="rate of the constraint samples (at 30 a landing's centre of pressure "
+        "left the foot between them)",
     )
     max_iterations: int = Field(default=3000, ge=1, le=1_000_000)
     time_limit_s: float = Field(default=600.0, gt=0, le=86_400)
