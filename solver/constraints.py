@@ -184,8 +184,8 @@ def _edge_margins(  # type: ignore[no-untyped-def]
 
 
 # The solve holds joint torques to this fraction of their limits: a landing's knee torque
-# peaks between the 30 Hz samples (254 N m at 120 fps where the samples on either side
-# held 220 and the 240 N m limit).
+# peaks between samples (measured on a 30 Hz grid: 254 N m at 120 fps where the samples on
+# either side held 220 and the 240 N m limit).
 TORQUE_MARGIN = 0.9
 
 

@@ -191,10 +191,9 @@ def heel_lift_support(foot: FootGeometry, pitch: Tensor) -> tuple[Tensor, Tensor
     return centre, corners
 
 
-def foot_pitch(feet: tuple[FootGeometry, FootGeometry], rotation: Tensor, origin: Tensor) -> Tensor:
+def foot_pitch(feet: tuple[FootGeometry, FootGeometry], rotation: Tensor) -> Tensor:
     """``(..., 2)`` radians each foot's heel is lifted above its toe (zero for a flat foot
-    or one whose toe is the higher), from the ankles' world rotations ``(..., 2, 3, 3)``
-    and origins ``(..., 2, 3)``."""
+    or one whose toe is the higher), from the ankles' world rotations ``(..., 2, 3, 3)``."""
     dtype = rotation.dtype
     heel = torch.stack([torch.tensor(f.heel, dtype=dtype) for f in feet])  # (2, 3)
     toe = torch.stack([torch.tensor(f.toe, dtype=dtype) for f in feet])
@@ -210,7 +209,7 @@ def lifted_support(
     lifts ``(..., 2)`` of the feet with ankle rotations ``(..., 2, 3, 3)`` and origins
     ``(..., 2, 3)``: :func:`heel_lift_support` at each foot's :func:`foot_pitch`, as the
     solver models a foot rolling onto its toes."""
-    pitch = foot_pitch(feet, rotation, origin)
+    pitch = foot_pitch(feet, rotation)
     centres, corners = [], []
     for side, foot in enumerate(feet):
         centre, polygon = heel_lift_support(foot, pitch[..., side])

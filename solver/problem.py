@@ -407,7 +407,7 @@ def pose_pitches(
     """``(2,)`` radians each foot's heel is lifted in a full pose ``(C,)``."""
     fk = forward_kinematics(skeleton, torch.tensor(pose, dtype=torch.float64))
     rows = [f.joint for f in feet]
-    return foot_pitch(feet, fk.rotation[rows], fk.position[rows]).numpy()
+    return foot_pitch(feet, fk.rotation[rows]).numpy()
 
 
 def pose_swivels(

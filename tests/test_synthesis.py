@@ -528,7 +528,7 @@ def test_a_lifted_heel_keeps_the_toe_on_its_target(db: MotionDatabase, spec: Job
         )
         checked += int(ok.sum())
         rows = [f.joint for f in problem.feet]
-        read = foot_pitch(problem.feet, fk.rotation[:, rows], fk.position[:, rows])[:, side]
+        read = foot_pitch(problem.feet, fk.rotation[:, rows])[:, side]
         assert torch.allclose(read[ok], torch.full_like(read[ok], math.radians(20.0)), atol=1e-9)
         centre, corners = heel_lift_support(foot, torch.tensor([0.0, math.radians(20.0)]))
         assert np.allclose(centre[0].numpy(), foot.centre)
