@@ -38,7 +38,8 @@ touchdown fall on samples; a sample on a phase boundary is in contact with every
 is down in either phase (the instant of lift-off or touchdown). Two more stance samples lie
 :data:`PROBE_STEP` and twice that before each lift-off and after each touchdown: the
 stance centre of mass's velocity there is then a derivative in time (to ~1e-4 m/s), not a
-difference over a 30 Hz step that a 120 fps motion shows as a 2 cm/s impulse.
+difference over a 30 Hz step, which a 120 fps motion showed as an impulse of up to
+0.3 m/s.
 
 Velocities and accelerations are finite differences on this grid, exact on quadratics,
 for every channel alike (IK-driven and PCA-driven samples share one derivative rule)
@@ -134,12 +135,11 @@ class Problem:
     :data:`BLEND_TIME` in the air); start, end: ``(B', C)`` channels of the start and end
     poses (metres, radians); end_legs: ``(B', 2, 4)`` the start and end poses' knee
     swivels and heel lifts (left, right); initial: ``(B', N)`` the initial guesses;
-    knee_limit: radians
-    of each knee's largest stance flexion; mean_outside: ``(B', n)`` the mean pose outside
-    the space halfway through the motion, outside_drift: ``(B', n)`` its change from the
-    start to the end (module doc); torque_limits: the limited joints and their limits;
-    key_poses: ``(B', P, C)`` channels of the spec's key poses; key_spline: ``(P, K)``
-    the spline's evaluation rows at their times.
+    knee_limit: radians of each knee's largest stance flexion; mean_outside: ``(B', n)``
+    the mean pose outside the space halfway through the motion, outside_drift:
+    ``(B', n)`` its change from the start to the end (module doc); torque_limits: the
+    limited joints and their limits; key_poses: ``(B', P, C)`` channels of the spec's
+    key poses; key_spline: ``(P, K)`` the spline's evaluation rows at their times.
 
     ``B'`` is 1 for one job's problem and B for a stack of jobs of one structure
     (:func:`stack_problems`), which differ only in those per-job fields; everything else
@@ -387,7 +387,7 @@ def _initial_guess(
     fixed_mean: bool,
 ) -> np.ndarray:
     """Section 5: the parameters of the start and end poses, linearly interpolated;
-    ``legs (2, 4)``: their knee swivels and heel lifts (:func:`pose_leg_parameters`)."""
+    ``legs (2, 4)``: their :func:`pose_leg_parameters`."""
     index = list(basis.channel_index)
     a0, a1 = basis.project(start[index]), basis.project(end[index])
     if not fixed_mean:  # the coordinates C = m + A, about the basis mean at first
@@ -401,36 +401,28 @@ def _initial_guess(
     return np.concatenate(parts)
 
 
-def pose_pitches(
-    skeleton: Skeleton, feet: tuple[FootGeometry, FootGeometry], pose: np.ndarray
+def pose_leg_parameters(
+    skeleton: Skeleton,
+    legs: tuple[LegChain, LegChain],
+    feet: tuple[FootGeometry, FootGeometry],
+    pose: np.ndarray,
 ) -> np.ndarray:
-    """``(2,)`` radians each foot's heel is lifted in a full pose ``(C,)``."""
+    """``(4,)`` a full pose's ``(C,)`` knee swivels and heel lifts (radians; left, right)."""
     fk = forward_kinematics(skeleton, torch.tensor(pose, dtype=torch.float64))
-    rows = [f.joint for f in feet]
-    return foot_pitch(feet, fk.rotation[rows]).numpy()
-
-
-def pose_swivels(
-    skeleton: Skeleton, legs: tuple[LegChain, LegChain], pose: np.ndarray
-) -> np.ndarray:
-    """``(2,)`` knee swivels of a full pose ``(C,)``."""
-    q = torch.tensor(pose, dtype=torch.float64)
-    fk = forward_kinematics(skeleton, q)
-    out = []
-    for leg in legs:
-        parent = skeleton.parents[leg.hip]
-        out.append(
-            float(
-                leg_swivel(
-                    leg,
-                    fk.position[leg.hip],
-                    fk.rotation[parent],
-                    fk.position[leg.knee],
-                    fk.position[leg.ankle],
-                )
+    swivels = [
+        float(
+            leg_swivel(
+                leg,
+                fk.position[leg.hip],
+                fk.rotation[skeleton.parents[leg.hip]],
+                fk.position[leg.knee],
+                fk.position[leg.ankle],
             )
         )
-    return np.array(out)
+        for leg in legs
+    ]
+    pitches = foot_pitch(feet, fk.rotation[[f.joint for f in feet]]).numpy()
+    return np.concatenate((swivels, pitches))
 
 
 def fill_targets(
@@ -655,10 +647,7 @@ def build_problem(db: MotionDatabase, spec: JobSpec) -> Problem:
     )
     feet = foot_geometry(skeleton)
     leg_parameters = np.stack(
-        [
-            np.concatenate((pose_swivels(skeleton, legs, pose), pose_pitches(skeleton, feet, pose)))  # type: ignore[arg-type]
-            for pose in (start, end)
-        ]
+        [pose_leg_parameters(skeleton, legs, feet, pose) for pose in (start, end)]  # type: ignore[arg-type]
     )
     initial = _initial_guess(
         basis, spline, times, start, end, leg_parameters, spec.solver.fixed_mean

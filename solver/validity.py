@@ -60,13 +60,17 @@ class ContactSchedule:
         """``(n,)`` the first frame after each change of contact."""
         return np.flatnonzero((np.diff(self.down.astype(np.int8), axis=0) != 0).any(-1)) + 1
 
+    def near_changes(self, frames: int) -> np.ndarray:
+        """``(T,)`` bool: the ``frames`` frames on each side of every change of contact."""
+        out = np.zeros(self.down.shape[0], dtype=bool)
+        for first in self.changes():
+            out[max(first - frames, 0) : first + frames] = True
+        return out
+
     def spanning(self) -> np.ndarray:
         """``(T,)`` bool: frames whose acceleration's stencil spans a change of contact
         (frames ``k - 2 .. k + 2``: :func:`frame_derivatives` differentiates twice)."""
-        out = np.zeros(self.down.shape[0], dtype=bool)
-        for first in self.changes():
-            out[max(first - 2, 0) : first + 2] = True
-        return out
+        return self.near_changes(2)
 
 
 @dataclass(frozen=True)
@@ -203,14 +207,12 @@ def _foot_world(
     rows: list[int],
     attr: str,
 ) -> Tensor:
+    """World positions ``(T, 2, 3)`` of one point ``attr`` (``"heel"``, ``"toe"``) of each
+    foot."""
     out = []
     for foot, row in zip(feet, rows, strict=True):
         local = torch.tensor(getattr(foot, attr), dtype=torch.float64)
-        R, x = rotation[:, row], origin[:, row]
-        if local.ndim == 1:
-            out.append(x + (R @ local[:, None])[..., 0])
-        else:
-            out.append(x[:, None] + (R[:, None] @ local[..., None])[..., 0])
+        out.append(origin[:, row] + (rotation[:, row] @ local[:, None])[..., 0])
     return torch.stack(out, dim=1)
 
 
@@ -245,7 +247,7 @@ def validity_metrics(
     interior = torch.zeros_like(flight)
     interior[2:-2] = True
     measured = interior & ~torch.tensor(schedule.spanning())
-    in_flight = flight & measured & _away_from_changes(schedule.down, guard_frames)
+    in_flight = flight & measured & ~torch.tensor(schedule.near_changes(guard_frames))
     feet = foot_geometry(body.skeleton)
     rows = [k.joints.index(f.joint) for f in feet]
     centres, corners, _ = lifted_support(feet, k.rotation[:, rows], k.origin[:, rows])
@@ -304,15 +306,6 @@ def velocity_jump(com: Tensor, schedule: ContactSchedule, frame_time: float) -> 
         jump = float((v[1] - v[0]).norm())
         worst = jump if math.isnan(worst) else max(worst, jump)
     return worst
-
-
-def _away_from_changes(down: np.ndarray, guard: int) -> Tensor:
-    """``(T,)`` bool: frames at least ``guard`` frames from any change of contact."""
-    changes = np.flatnonzero((np.diff(down.astype(np.int8), axis=0) != 0).any(-1)) + 1
-    keep = np.ones(down.shape[0], dtype=bool)
-    for c in changes:
-        keep[max(c - guard, 0) : c + guard] = False
-    return torch.tensor(keep)
 
 
 def _max(values: Tensor) -> float:
