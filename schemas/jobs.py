@@ -49,6 +49,9 @@ class TerminationModel(_Model):
     status: str
     converged: bool
     stages: list[StageModel]
+    conflicts: list[str] = Field(
+        default_factory=list, description="what the spec asks that no body can do (not solved)"
+    )
 
 
 class ValiditySummary(_Model):

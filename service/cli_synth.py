@@ -291,6 +291,8 @@ def synth_command(
             f"stage {s.stage}: {s.status}, {s.iterations} iterations, objective {s.objective:.5g}, "
             f"max violation {s.max_violation:.3g}, {s.wall_time:.1f} s"
         )
+    for conflict in result.conflicts:
+        typer.echo(f"infeasible: {conflict.message}", err=True)
     typer.echo(f"wrote {output}")
     if not result.converged:
         raise typer.Exit(code=1)

@@ -50,6 +50,7 @@ def synthesis_report(
             },
         },
         "stages": [asdict(s) for s in result.stages],
+        "conflicts": [asdict(c) for c in result.conflicts],
         "objective_terms": result.terms,
         "validity": validity_summary(check),
         "series": result.series.to_json(),

@@ -208,6 +208,7 @@ class Worker:
             "status": last.status,
             "converged": result.converged,
             "stages": [asdict(s) for s in result.stages],
+            "conflicts": [c.message for c in result.conflicts],
         }
         final = CANCELLED if last.status == "cancelled" else SUCCEEDED
         done = self.store.finish(

@@ -21,6 +21,7 @@ from schemas.spec import JobSpec
 from solver.constraints import Constraints, constraints
 from solver.database import MotionDatabase
 from solver.dynamics import InverseDynamicsResult, dynamics_layout, momentum
+from solver.feasibility import Conflict, problem_conflicts
 from solver.motion import Motion
 from solver.objective import (
     ObjectiveTerms,
@@ -72,6 +73,7 @@ class SynthesisResult:
     terms: dict[str, float]
     unknowns: Tensor
     series: MotionSeries
+    conflicts: tuple[Conflict, ...] = ()
 
     @property
     def converged(self) -> bool:
@@ -327,6 +329,29 @@ def _progress_callback(
     return lambda p: callback(JobProgress(p.problem, stage, len(stages), p))
 
 
+def unsolved_result(problem: Problem, conflicts: tuple[Conflict, ...]) -> SynthesisResult:
+    """The result of a job not optimized for its ``conflicts``: every stage
+    ``infeasible`` after 0 iterations, the motion of the initial guess."""
+    x = problem.initial[0]
+    stages = []
+    for stage in (1, 2) if problem.spec.solver.two_stages else (2,):
+        with torch.no_grad():
+            _, _, terms, cons = _Evaluator(problem, stage).evaluate(x[None])
+        worst = _worst_families(cons)
+        stages.append(
+            StageReport(
+                stage=stage,
+                status="infeasible",
+                iterations=0,
+                objective=float(terms.total[0]),
+                max_violation=max(worst.values(), default=0.0),
+                wall_time=0.0,
+                worst_families=worst,
+            )
+        )
+    return replace(_result(problem, x, tuple(stages)), conflicts=conflicts)
+
+
 def _result(problem: Problem, x: Tensor, stages: tuple[StageReport, ...]) -> SynthesisResult:
     """A job's result from its own problem and its unknowns ``(N,)``."""
     with torch.no_grad():
@@ -357,13 +382,19 @@ def synthesize(
 
     ``callback`` gets a :class:`JobProgress` (``job``: the index in ``specs``) after
     every inner iteration; ``should_stop(job)`` cancels that job. A spec the database
-    cannot serve raises ``ValueError`` (or :class:`~solver.bvh.BVHError`).
+    cannot serve raises ``ValueError`` (or :class:`~solver.bvh.BVHError`); one that asks
+    what no body can do (:mod:`solver.feasibility`) is not optimized: its stages end
+    ``infeasible`` at the initial guess, with its conflicts.
     """
     problems = [build_problem(db, spec) for spec in specs]
+    results: dict[int, SynthesisResult] = {}
     groups: dict[str, list[int]] = {}
     for index, spec in enumerate(specs):
-        groups.setdefault(structure_key(spec), []).append(index)
-    results: dict[int, SynthesisResult] = {}
+        conflicts = problem_conflicts(problems[index])
+        if conflicts:
+            results[index] = unsolved_result(problems[index], conflicts)
+        else:
+            groups.setdefault(structure_key(spec), []).append(index)
     for indices in groups.values():
         solved = solve_batch(
             [problems[i] for i in indices],
