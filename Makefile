@@ -4,7 +4,7 @@ VENV ?= .venv
 BIN := $(VENV)/bin
 export LOWDIM_MOCAP_DIR ?= $(abspath ../shared/mocap)
 
-.PHONY: venv test lint format bench-io bench-optimizer bench-dynamics bench-synthesis bench-groundtruth bench-service serve studio clean
+.PHONY: venv test lint format bench-io bench-optimizer bench-dynamics bench-synthesis bench-groundtruth bench-dimensions bench-service serve studio clean
 
 $(BIN)/lowdim: pyproject.toml
 	test -x $(BIN)/python || $(PYTHON) -m venv $(VENV)
@@ -57,6 +57,13 @@ bench-synthesis: venv
 
 bench-groundtruth: venv
 	$(BIN)/python -m bench.groundtruth
+
+# Section 5's comparison on 13_11: 6-D with the prior, 20-D with and without, full space.
+bench-dimensions: venv
+	$(BIN)/python -m bench.groundtruth --dims 6 13_11
+	$(BIN)/python -m bench.groundtruth --dims 20 13_11
+	$(BIN)/python -m bench.groundtruth --dims 20 --prior 0 13_11
+	$(BIN)/python -m bench.groundtruth --dims full --prior 0 13_11
 
 bench-service: venv
 	$(BIN)/python -m bench.service

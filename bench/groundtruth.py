@@ -1,23 +1,26 @@
 """Synthesized forward jumps against the real ones, leave-one-out.
 
-Run as ``python -m bench.groundtruth [CLIP ...]`` (``make bench-groundtruth``). For every
-forward jump of the database's cgspeed-daz convention (or the clips named), sketch a
-spec from the clip (``spec-from-clip``: its poses, contacts, durations and peak COM
-height), synthesize it in a 7-D space of the *other* jumps of that convention (forward
-and vertical; never the clip itself), and measure the result against the clip frame by
-frame (:mod:`solver.groundtruth`) and with ``lowdim check``.
+Run as ``python -m bench.groundtruth [--dims D|full] [--prior W] [CLIP ...]``
+(``make bench-groundtruth``; ``make bench-dimensions`` runs the space comparison). For
+every forward jump of the database's cgspeed-daz convention (or the clips named), sketch
+a spec from the clip (``spec-from-clip``: its poses, contacts, durations and peak COM
+height), synthesize it in a D-dimensional space (default 7) of the *other* jumps of
+that convention (forward and vertical; never the clip itself) with prior weight wP = W
+(default 1), and measure the result against the clip frame by frame
+(:mod:`solver.groundtruth`) and with ``lowdim check``. ``--dims full`` keeps every
+component (the full space of the joint angles, Section 5's comparison).
 
 Each solve runs under ``LOWDIM_BENCH_SECONDS`` (default 900) of wall time on one torch
-thread. Rows are merged into ``bench/results/groundtruth.json`` by clip, so that clips
-can be measured in separate runs; the synthesized BVHs go beside it.
+thread. Rows are merged into ``bench/results/groundtruth.json`` by clip, D and W, so
+that they can be measured in separate runs; the synthesized BVHs go beside it.
 """
 
 from __future__ import annotations
 
+import argparse
 import json
 import os
 import platform
-import sys
 import time
 from pathlib import Path
 
@@ -29,11 +32,12 @@ from solver.bvh import write_bvh
 from solver.check import check_motion
 from solver.database import MotionDatabase
 from solver.groundtruth import ground_truth_errors
+from solver.problem import choose_basis
 from solver.sketch import sketch_clip, spec_from_clip
 from solver.synthesis import synthesize
 
 RESULTS = Path(__file__).parent / "results"
-CONVENTION, BEHAVIORS, DIMS = "cgspeed-daz", ("jump_forward", "jump_vertical"), 7
+CONVENTION, BEHAVIORS = "cgspeed-daz", ("jump_forward", "jump_vertical")
 
 
 def jump_clips(db: MotionDatabase) -> tuple[list[str], list[str]]:
@@ -43,12 +47,20 @@ def jump_clips(db: MotionDatabase) -> tuple[list[str], list[str]]:
     return forward, [r.id for r in records]
 
 
-def measure(db: MotionDatabase, clip: str, jumps: list[str], seconds: float) -> dict[str, object]:
+def measure(
+    db: MotionDatabase, clip: str, jumps: list[str], dims: int | None, prior: float, seconds: float
+) -> dict[str, object]:
+    """One leave-one-out solve of ``clip`` (module doc); dims None: the full space."""
     basis = [c for c in jumps if c != clip]
     motion = db.load(clip)
-    spec = spec_from_clip(motion, db.get(clip), BasisChoice(clips=basis, dims=DIMS), clip)
+    spec = spec_from_clip(motion, db.get(clip), BasisChoice(clips=basis, dims=dims or 1), clip)
+    d = len(choose_basis(db, spec).channel_index) if dims is None else dims
     spec = spec.model_copy(
-        update={"solver": spec.solver.model_copy(update={"time_limit_s": seconds})}
+        update={
+            "basis": spec.basis.model_copy(update={"dims": d}),
+            "solver": spec.solver.model_copy(update={"time_limit_s": seconds}),
+            "weights": spec.weights.model_copy(update={"prior": prior}),
+        }
     )
     started = time.perf_counter()
     result = synthesize([spec], db)[0]
@@ -56,11 +68,15 @@ def measure(db: MotionDatabase, clip: str, jumps: list[str], seconds: float) -> 
     body = build_body(result.motion.skeleton, db.get(clip).convention, spec.character.mass_kg)
     errors = ground_truth_errors(result.motion, sketch_clip(motion).motion, body)
     check = check_motion(result.motion, spec, body, db=db)
-    write_bvh(result.motion, RESULTS / "groundtruth" / f"{clip}.bvh")
+    key = row_key(clip, d if dims is not None else None, prior)
+    write_bvh(result.motion, RESULTS / "groundtruth" / f"{key.replace(' ', '_')}.bvh")
     return {
+        "key": key,
         "clip": clip,
         "basis": basis,
-        "dims": DIMS,
+        "dims": d,
+        "full_space": dims is None,
+        "prior_weight": prior,
         "duration_s": round(result.motion.duration, 4),
         "unknowns": int(result.unknowns.numel()),
         "stages": [
@@ -84,13 +100,17 @@ def measure(db: MotionDatabase, clip: str, jumps: list[str], seconds: float) -> 
     }
 
 
+def row_key(clip: str, dims: int | None, prior: float) -> str:
+    return f"{clip} d={'full' if dims is None else dims} wP={prior:g}"
+
+
 def print_row(row: dict[str, object]) -> None:
     stages = row["stages"]
     basis = row["basis"]
     assert isinstance(stages, list) and isinstance(basis, list)
     status = "/".join(str(s["status"]) for s in stages)
     print(
-        f"{row['clip']!s:7s} basis {','.join(basis):30s} "
+        f"{row['key']!s:22s} basis {','.join(basis):30s} "
         f"joints {row['joint_rmse_deg']:5.1f} deg  root {row['root_rmse_deg']:5.1f} deg  "
         f"COM {row['com_rmse_cm']:5.1f} cm (max {row['com_max_cm']:5.1f})  "
         f"{row['wall_s']:6.1f} s  {status}  check {'passed' if row['check_passed'] else 'FAILED'}"
@@ -98,6 +118,11 @@ def print_row(row: dict[str, object]) -> None:
 
 
 def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    parser.add_argument("clips", nargs="*", help="forward jumps (default: all)")
+    parser.add_argument("--dims", default="7", help="components of the space, or 'full'")
+    parser.add_argument("--prior", type=float, default=1.0, help="prior weight wP")
+    args = parser.parse_args()
     torch.set_num_threads(1)
     mocap = os.environ.get("LOWDIM_MOCAP_DIR")
     if not mocap:
@@ -105,13 +130,14 @@ def main() -> None:
     seconds = float(os.environ.get("LOWDIM_BENCH_SECONDS", "900"))
     db = MotionDatabase(Path(mocap), cache_dir=os.environ.get("LOWDIM_CACHE_DIR"))
     forward, jumps = jump_clips(db)
-    clips = sys.argv[1:] or forward
+    clips = args.clips or forward
     unknown = sorted(set(clips) - set(forward))
     if unknown:
         raise SystemExit(f"not a {CONVENTION} forward jump: {', '.join(unknown)}")
+    dims = None if args.dims == "full" else int(args.dims)
     (RESULTS / "groundtruth").mkdir(parents=True, exist_ok=True)
     for clip in clips:
-        row = measure(db, clip, jumps, seconds)
+        row = measure(db, clip, jumps, dims, args.prior, seconds)
         print_row(row)
         save_row(row, seconds)
 
@@ -120,8 +146,8 @@ def save_row(row: dict[str, object], seconds: float) -> None:
     """Merge one clip's row into the results file (read just now: runs may overlap)."""
     path = RESULTS / "groundtruth.json"
     saved = json.loads(path.read_text(encoding="utf-8")) if path.is_file() else {"rows": []}
-    rows = {r["clip"]: r for r in saved["rows"]}
-    rows[str(row["clip"])] = {**row, "time_limit_s": seconds}
+    rows = {r["key"]: r for r in saved["rows"]}
+    rows[str(row["key"])] = {**row, "time_limit_s": seconds}
     out = {
         "machine": {"platform": platform.platform(), "cpus": os.cpu_count(), "torch_threads": 1},
         "rows": [rows[c] for c in sorted(rows)],

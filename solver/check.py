@@ -122,6 +122,9 @@ class CheckReport:
             CheckRow("foot sliding", v.sliding_mm, t.sliding_mm, "mm"),
             CheckRow("ground penetration", v.penetration_mm, t.penetration_mm, "mm"),
             CheckRow(
+                "body clearance", v.body_clearance_m * 100, t.body_clearance_m * 100, "cm", False
+            ),
+            CheckRow(
                 "velocity jump at contact changes", v.velocity_jump_mps, t.velocity_jump_mps, "m/s"
             ),
             CheckRow(

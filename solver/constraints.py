@@ -9,8 +9,11 @@ position is, by construction). Physics: in flight the root's residual torque abo
 centre of mass vanishes (angular momentum is conserved); in stance (second stage only) the
 ground force of each foot after the Ko-Badler split pushes, stays in the friction cone, and
 has its centre of pressure inside the foot; and (second stage) every limited joint's
-torque magnitude stays within :mod:`solver.limits`. Forces are scaled by body weight,
-torques by body weight x 1 m (the limits by themselves), lengths are metres.
+torque magnitude stays within :mod:`solver.limits`. The body stays above the ground:
+every joint above the ankles keeps its centre :data:`CLEARANCE` above it (without this,
+a long stance sank the pelvis 26 cm through the floor, the legs folded above the feet).
+Forces are scaled by body weight, torques by body weight x 1 m (the limits by
+themselves), lengths are metres.
 """
 
 from __future__ import annotations
@@ -21,11 +24,13 @@ import torch
 from torch import Tensor
 
 from solver.dynamics import InverseDynamicsResult, dynamics_layout, momentum
-from solver.ground import heel_lift_support
+from solver.ground import above_feet, heel_lift_support
 from solver.objective import G, StanceGround, actuated_torques, stance_ground
 from solver.problem import Problem, Trajectory, split_unknowns
 
 SOFTMAX_SHARPNESS = 200.0  # 1/m: the soft maximum of COM height is within ~5 mm of the max
+# Metres: a joint's centre lies inside the body, this far at least from its surface.
+CLEARANCE = 0.05
 
 
 @dataclass(frozen=True)
@@ -204,6 +209,16 @@ def torque_constraints(
     return excess.flatten(1), ["torque_limit"] * excess[0].numel()
 
 
+def clearance_constraints(
+    problem: Problem, dynamics: InverseDynamicsResult
+) -> tuple[Tensor, list[str]]:
+    """``CLEARANCE - y <= 0`` for every joint above the ankles at every sample (m)."""
+    k = dynamics.kinematics
+    rows = above_feet(problem.skeleton, problem.feet, k.joints)
+    gap = CLEARANCE - k.origin[..., rows, 1]  # (B, S, R')
+    return gap.flatten(1), ["ground_clearance"] * gap[0].numel()
+
+
 def reach_constraints(motion: Trajectory) -> tuple[Tensor, list[str]]:
     flat = motion.reach_excess.flatten(1)
     return flat, ["contact_reach"] * flat.shape[1]
@@ -233,7 +248,11 @@ def constraints(
         continuity_constraints(motion),
         height_constraint(problem, dynamics),
     ]
-    ineq_parts = [reach_constraints(motion), knee_constraints(motion)]
+    ineq_parts = [
+        reach_constraints(motion),
+        knee_constraints(motion),
+        clearance_constraints(problem, dynamics),
+    ]
     if stage == 2:
         eq_parts.append(flight_constraints(problem, dynamics))
         ground = stance_ground(problem, dynamics, motion.pitch) if ground is None else ground

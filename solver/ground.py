@@ -112,6 +112,23 @@ class FootWrenches:
     pressure_moment: Tensor
 
 
+def above_feet(
+    skeleton: Skeleton, feet: tuple[FootGeometry, FootGeometry], joints: tuple[int, ...]
+) -> list[int]:
+    """Positions in ``joints`` of those that are neither an ankle nor below one: the
+    body whose joint centres must stay above the ground."""
+    ankles = {f.joint for f in feet}
+
+    def in_foot(j: int) -> bool:
+        while j >= 0:
+            if j in ankles:
+                return True
+            j = skeleton.parents[j]
+        return False
+
+    return [row for row, j in enumerate(joints) if not in_foot(j)]
+
+
 def load_shares(com: Tensor, centres: Tensor, down: Tensor) -> Tensor:
     """Ko and Badler's shares: ``(..., 2)`` from the centre of mass ``(..., 3)``, the
     feet's support centres ``(..., 2, 3)`` and which feet are down ``(..., 2)`` bool."""

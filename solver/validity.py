@@ -34,7 +34,13 @@ from torch import Tensor
 from solver.body import Body
 from solver.differences import difference_weights
 from solver.dynamics import GRAVITY, inverse_dynamics, momentum
-from solver.ground import FootGeometry, foot_geometry, lifted_support, split_ground_wrench
+from solver.ground import (
+    FootGeometry,
+    above_feet,
+    foot_geometry,
+    lifted_support,
+    split_ground_wrench,
+)
 from solver.motion import Motion
 from solver.preprocess import unwrap_channels
 
@@ -83,6 +89,7 @@ class ValidityThresholds:
     cop_margin_m: float = -0.03
     sliding_mm: float = 30.0
     penetration_mm: float = 20.0
+    body_clearance_m: float = 0.0
     velocity_jump_mps: float = 0.1
     # Used by solver.check, not by ValidityReport.failures: RMS pose error (degrees) at
     # the start, end and key poses; joint torque over its limit, as a fraction of it.
@@ -100,7 +107,9 @@ class ValidityReport:
     smallest signed distance of a centre of pressure inside its support polygon
     (negative: outside); sliding_mm: largest horizontal travel in one stance of the
     foot's heel or toe, whichever stays put better;
-    penetration_mm: deepest foot point below the ground; velocity_jump_mps: largest
+    penetration_mm: deepest foot point below the ground; body_clearance_m: height of the
+    lowest joint centre above the ankles over the ground (a body lying on or through the
+    floor has none above it); velocity_jump_mps: largest
     change of the centre of mass's velocity across a contact change (an impulse).
     """
 
@@ -111,6 +120,7 @@ class ValidityReport:
     cop_margin_m: float
     sliding_mm: float
     penetration_mm: float
+    body_clearance_m: float
     velocity_jump_mps: float
 
     def failures(self, limits: ValidityThresholds) -> list[str]:
@@ -145,6 +155,10 @@ class ValidityReport:
             (
                 self.penetration_mm > limits.penetration_mm,
                 f"a foot sinks {self.penetration_mm:.0f} mm into the ground",
+            ),
+            (
+                self.body_clearance_m < limits.body_clearance_m,
+                f"a joint centre is {-self.body_clearance_m * 100:.0f} cm below the ground",
             ),
             (
                 self.velocity_jump_mps > limits.velocity_jump_mps,
@@ -273,6 +287,8 @@ def validity_metrics(
         cop_margin_m=-_max(-margin[active & (normal > 0)]),
         sliding_mm=_sliding(points, schedule.down) * 1000,
         penetration_mm=max(0.0, ground - float(points[..., 1].min())) * 1000,
+        body_clearance_m=float(k.origin[:, above_feet(body.skeleton, feet, k.joints), 1].min())
+        - ground,
         velocity_jump_mps=velocity_jump(mom.com, schedule, motion.frame_time),
     )
 

@@ -237,6 +237,21 @@ def test_c_a_broken_motion_fails_and_names_the_metric(
         assert name in output
 
 
+def test_c_a_body_through_the_floor_breaks_the_body_clearance(
+    cli_env: None, db: MotionDatabase, tmp_path: Path
+) -> None:
+    motion, _ = standing(db)
+    _, _, upright = check(*write_case(tmp_path, motion, standing_spec(motion)), "--json")
+    values = np.array(motion.channels)
+    values[:, motion.skeleton.position_channel_indices(0)["Y"]] -= 1.0
+    sunk = motion.replace(channels=values)
+    code, _, report = check(*write_case(tmp_path, sunk, standing_spec(sunk)), "--json")
+    assert code == 1 and upright is not None and report is not None
+    assert row(upright, "body clearance") > 30.0  # knees and hands well above the floor
+    assert row(report, "body clearance") == pytest.approx(row(upright, "body clearance") - 100.0)
+    assert "body clearance" in failing(report)
+
+
 def test_c_a_fast_arm_wave_breaks_the_torque_limit(
     cli_env: None, db: MotionDatabase, tmp_path: Path
 ) -> None:

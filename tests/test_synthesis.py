@@ -11,6 +11,7 @@ from torch import Tensor
 
 from schemas.spec import BasisChoice, JobSpec
 from solver.bvh import format_bvh, parse_bvh
+from solver.constraints import CLEARANCE
 from solver.database import MotionDatabase
 from solver.dynamics import GRAVITY, center_of_mass
 from solver.kinematics import forward_kinematics
@@ -153,6 +154,36 @@ def test_flight_is_ballistic_and_starts_at_the_stance_motion(
     assert not bool(problem.flight[problem.lift_off].any())
     assert not bool(problem.flight[problem.touchdown].any())
     assert bool(problem.flight[problem.lift_off + 1].all())
+
+
+def test_ground_clearance_is_each_joint_centres_height_above_the_ground(
+    db: MotionDatabase, spec: JobSpec
+) -> None:
+    """The clearance rows equal CLEARANCE minus the joint heights of forward kinematics
+    of the trajectory's channels (an independent path), for every joint above the
+    ankles, in both stages."""
+    problem = build_problem(db, spec)
+    x = problem.initial.clone()
+    root = problem.sizes()["coefficients"]
+    x[0, root + 1 : root + 3 * problem.control_points : 3] -= 1.0  # sink the root a metre
+    motion, dynamics, _, cons = _Evaluator(problem, stage=1).evaluate(x)
+    rows = [i for i, f in enumerate(cons.ineq_families) if f == "ground_clearance"]
+    feet = {f.joint for f in problem.feet}
+    below = set(feet)
+    for j, parent in enumerate(problem.skeleton.parents):
+        if parent in below:
+            below.add(j)
+    joints = [j for j in dynamics.kinematics.joints if j not in below]
+    assert len(rows) == problem.samples * len(joints)
+    heights = forward_kinematics(problem.skeleton, motion.q[0]).position[:, joints, 1]
+    np.testing.assert_allclose(
+        cons.ineq[0, rows].reshape(problem.samples, len(joints)).numpy(),
+        (CLEARANCE - heights).numpy(),
+        atol=1e-12,
+    )
+    assert float(cons.ineq[0, rows].max()) > 0  # the sunk root violates it
+    stage2 = _Evaluator(problem, stage=2).evaluate(x)[3]
+    assert stage2.ineq_families[: len(cons.ineq_families)] == cons.ineq_families
 
 
 def test_evaluator_computes_each_point_once(db: MotionDatabase, spec: JobSpec) -> None:
