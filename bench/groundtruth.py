@@ -146,7 +146,7 @@ def save_row(row: dict[str, object], seconds: float) -> None:
     """Merge one clip's row into the results file (read just now: runs may overlap)."""
     path = RESULTS / "groundtruth.json"
     saved = json.loads(path.read_text(encoding="utf-8")) if path.is_file() else {"rows": []}
-    rows = {r["key"]: r for r in saved["rows"]}
+    rows = {r["key"]: r for r in saved["rows"] if "key" in r}
     rows[str(row["key"])] = {**row, "time_limit_s": seconds}
     out = {
         "machine": {"platform": platform.platform(), "cpus": os.cpu_count(), "torch_threads": 1},

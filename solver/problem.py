@@ -515,7 +515,9 @@ def grid_fields(spec: JobSpec, times: np.ndarray, control_points: int) -> dict[s
     windows = flight_windows(spec)
     flight = ~down.any(axis=1)
     inside = (times[:, None] > windows[None, :, 0]) & (times[:, None] < windows[None, :, 1])
-    flight_phase = np.where(flight & inside.any(axis=1), inside.argmax(axis=1), -1)
+    flight_phase = np.full(len(times), -1)
+    if windows.size:  # argmax of no flights is undefined: a motion on the ground has none
+        flight_phase = np.where(flight & inside.any(axis=1), inside.argmax(axis=1), -1)
     spline = UniformBSpline(control_points, 0.0, float(times[-1]))
     d1, d2 = difference_matrices(times, regime_segments(flight_phase))
     nearest = np.abs(times[None, None, :] - windows[:, :, None]).argmin(axis=-1)

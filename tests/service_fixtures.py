@@ -162,3 +162,19 @@ def quick_jump(db: MotionDatabase, seconds: float) -> JobSpec:
         update={"sample_fps": 15.0, "control_points": 10, "time_limit_s": seconds}
     )
     return made.model_copy(update={"solver": solver, "output_fps": 30.0, "name": "quick jump"})
+
+
+def standing_still(db: MotionDatabase) -> JobSpec:
+    """Half a second of 13_11's standing start sketched from the clip (one double
+    support, 10 samples/s, K = 5, output at 30 fps): a solve that converges in both
+    stages and passes ``lowdim check``, in seconds."""
+    made = spec_from_clip(
+        db.load("13_11").slice_frames(0, 61),
+        db.get("13_11"),
+        BasisChoice(clips=["13_13", "13_39", "13_40"]),
+        "13_11",
+    )
+    solver = made.solver.model_copy(
+        update={"sample_fps": 10.0, "control_points": 5, "time_limit_s": 120.0}
+    )
+    return made.model_copy(update={"solver": solver, "output_fps": 30.0, "name": "standing"})

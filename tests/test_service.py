@@ -17,7 +17,7 @@ from solver.body import build_body
 from solver.bvh import parse_bvh
 from solver.check import check_motion
 from solver.database import MotionDatabase
-from tests.service_fixtures import Service, create_key, quick_jump, wait_for
+from tests.service_fixtures import Service, create_key, quick_jump, standing_still, wait_for
 
 pytestmark = pytest.mark.slow
 FINISHED = ("succeeded", "failed", "cancelled")
@@ -102,6 +102,22 @@ def test_submit_follow_and_download_a_solved_motion(
     report = alice.get(f"/v1/jobs/{job['id']}/report.json").json()
     assert report["validity"]["passed"] == check.passed
     assert len(report["series"]["times_s"]) == len(report["series"]["com_m"])
+
+
+def test_a_converged_job_downloads_a_motion_that_passes_check(
+    service: Service, alice: httpx.Client, db: MotionDatabase
+) -> None:
+    spec = standing_still(db)
+    job = wait_for(alice, str(submit(alice, spec)["id"]), FINISHED, timeout=240.0)
+    assert job["state"] == "succeeded", job
+    assert job["termination"]["converged"] is True
+    assert [s["status"] for s in job["termination"]["stages"]] == ["converged", "converged"]
+    bvh = alice.get(f"/v1/jobs/{job['id']}/result.bvh")
+    motion = parse_bvh(bvh.content, length_unit=0.01)
+    record = db.get("13_11")
+    check = check_motion(motion, spec, build_body(motion.skeleton, record.convention, 70.0), db=db)
+    assert check.passed, check.failures
+    assert job["validity"] == {"passed": True, "failures": []}
 
 
 def test_another_key_sees_none_of_alices_jobs(

@@ -130,6 +130,19 @@ def test_problem_layout(db: MotionDatabase, spec: JobSpec) -> None:
         build_problem(db, free)
 
 
+def test_a_motion_without_a_flight_has_no_flight_samples(db: MotionDatabase) -> None:
+    standing = spec_from_clip(
+        db.load("13_11").slice_frames(0, 61),
+        db.get("13_11"),
+        BasisChoice(clips=["13_13", "13_39", "13_40"]),
+        "13_11",
+    )
+    problem = build_problem(db, standing)
+    assert len(standing.phases) == 1 and problem.flights == 0
+    assert bool((problem.flight_phase == -1).all()) and not bool(problem.flight.any())
+    assert problem.velocity_stencil.shape == (0, 2, 3)
+
+
 def test_flight_is_ballistic_and_starts_at_the_stance_motion(
     db: MotionDatabase, spec: JobSpec
 ) -> None:
