@@ -4,7 +4,7 @@ VENV ?= .venv
 BIN := $(VENV)/bin
 export LOWDIM_MOCAP_DIR ?= $(abspath ../shared/mocap)
 
-.PHONY: venv test lint format bench-io bench-optimizer bench-dynamics bench-synthesis bench-groundtruth bench-dimensions bench-service serve studio clean
+.PHONY: venv test lint format bench-io bench-optimizer bench-dynamics bench-synthesis bench-groundtruth bench-dimensions bench-batch bench-service serve studio clean
 
 $(BIN)/lowdim: pyproject.toml
 	test -x $(BIN)/python || $(PYTHON) -m venv $(VENV)
@@ -64,6 +64,9 @@ bench-dimensions: venv
 	$(BIN)/python -m bench.groundtruth --dims 20 13_11
 	$(BIN)/python -m bench.groundtruth --dims 20 --prior 0 13_11
 	$(BIN)/python -m bench.groundtruth --dims full --prior 0 13_11
+
+bench-batch: venv
+	$(BIN)/python -m bench.batch
 
 bench-service: venv
 	$(BIN)/python -m bench.service

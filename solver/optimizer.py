@@ -795,18 +795,24 @@ def _complete_iterations(state: _State, done: Tensor, options: OptimizerOptions)
     z = torch.where(moved[:, None], search.z_lo, state.z)
     ev = search.ev_lo.where(moved, state.evaluation)
     failed = done & ~search.success
+    # A quasi-Newton direction that found no step may hold stale curvature (pairs of an
+    # earlier penalty): retry along the projected gradient before giving up. Without
+    # this, a stage-2 jump failed five subproblems in a row with one iteration each and
+    # ended "infeasible" while its violation was still falling.
+    retry = failed & state.memory.has_pairs & ~search.met_nonfinite
+    memory = remember(state.memory, z - state.z, ev.grad - state.evaluation.grad, moved)
     counted = done.long()
     new_state = replace(
         state,
         z=z,
         evaluation=ev,
-        memory=remember(state.memory, z - state.z, ev.grad - state.evaluation.grad, moved),
+        memory=forget(memory, retry),
         status=torch.where(
             failed & search.met_nonfinite, _CODES[Status.NUMERICAL_ERROR], state.status
         ),
         iterations=state.iterations + counted,
         inner_iterations=state.inner_iterations + counted,
-        stuck=torch.where(done, failed, state.stuck),
+        stuck=torch.where(done, failed & ~retry, state.stuck),
     )
     return replace(new_state, best=_keep_best(new_state, moved, options))
 
