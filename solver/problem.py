@@ -377,6 +377,44 @@ def choose_basis(db: MotionDatabase, spec: JobSpec) -> Basis:
     return build_basis(db, clips, energy=choice.energy, dims=choice.dims)
 
 
+def initial_root_path(
+    spec: JobSpec, times: np.ndarray, start: np.ndarray, end: np.ndarray
+) -> np.ndarray:
+    """``(S, 3)`` metres: the root's initial path over the feet.
+
+    Its height moves linearly from the start pose's to the end pose's. Over the ground
+    it keeps, in every stance phase, the start pose's offset from the centre of the
+    first stance's contact targets blending linearly into the end pose's offset from the
+    last stance's, about that phase's own centre; across a flight it moves linearly.
+    (Moving it linearly from start to end over the whole motion put it half a metre
+    from the planted feet of a 2 s first stance: an infeasible first guess.)
+    """
+    bounds = phase_bounds(spec)
+    total = float(bounds[-1])
+    centres = [
+        (i, np.mean([c.position for c in p.contacts if c.position is not None], axis=0))
+        for i, p in enumerate(spec.phases)
+        if any(c.position is not None for c in p.contacts)
+    ]
+    w = times / total
+    out = np.empty((len(times), 3))
+    out[:, 1] = (1 - w) * start[1] + w * end[1]
+    if not centres:
+        out[:, [0, 2]] = (1 - w)[:, None] * start[[0, 2]] + w[:, None] * end[[0, 2]]
+        return out
+    first, last = start[[0, 2]] - centres[0][1], end[[0, 2]] - centres[-1][1]
+    anchor_t, anchor_xz = [], []
+    for i, centre in centres:
+        for t in (bounds[i], bounds[i + 1]):
+            u = t / total
+            anchor_t.append(t)
+            anchor_xz.append(centre + (1 - u) * first + u * last)
+    xz = np.array(anchor_xz)
+    for column, axis in ((0, 0), (2, 1)):
+        out[:, column] = np.interp(times, anchor_t, xz[:, axis])
+    return out
+
+
 def _initial_guess(
     basis: Basis,
     spline: UniformBSpline,
@@ -385,16 +423,19 @@ def _initial_guess(
     end: np.ndarray,
     legs: np.ndarray,
     fixed_mean: bool,
+    root_path: np.ndarray,
 ) -> np.ndarray:
-    """Section 5: the parameters of the start and end poses, linearly interpolated;
-    ``legs (2, 4)``: their :func:`pose_leg_parameters`."""
+    """Section 5: the parameters of the start and end poses, linearly interpolated, the
+    root on ``root_path (S, 3)`` (:func:`initial_root_path`); ``legs (2, 4)``: their
+    :func:`pose_leg_parameters`."""
     index = list(basis.channel_index)
     a0, a1 = basis.project(start[index]), basis.project(end[index])
     if not fixed_mean:  # the coordinates C = m + A, about the basis mean at first
         a0, a1 = a0 + basis.mean @ basis.B, a1 + basis.mean @ basis.B
     w = (times / times[-1])[:, None]
     coefficients = spline.fit(times, (1 - w) * a0 + w * a1)
-    root = spline.fit(times, (1 - w) * start[:3] + w * end[:3])
+    root = spline.fit(times, root_path)
+    root[0], root[-1] = root_path[0], root_path[-1]  # clamped: the ends are the poses' roots
     swivel = spline.fit(times, (1 - w) * legs[0, :2] + w * legs[1, :2])
     pitch = spline.fit(times, (1 - w) * legs[0, 2:] + w * legs[1, 2:]).clip(min=0.0)
     parts = [coefficients.ravel(), root.ravel(), swivel.ravel(), pitch.ravel()]
@@ -652,7 +693,14 @@ def build_problem(db: MotionDatabase, spec: JobSpec) -> Problem:
         [pose_leg_parameters(skeleton, legs, feet, pose) for pose in (start, end)]  # type: ignore[arg-type]
     )
     initial = _initial_guess(
-        basis, spline, times, start, end, leg_parameters, spec.solver.fixed_mean
+        basis,
+        spline,
+        times,
+        start,
+        end,
+        leg_parameters,
+        spec.solver.fixed_mean,
+        initial_root_path(spec, times, start[:3], end[:3]),
     )
     return Problem(
         spec=spec,

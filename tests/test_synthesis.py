@@ -19,6 +19,7 @@ from solver.problem import (
     PROBE_STEP,
     build_problem,
     difference_matrices,
+    initial_root_path,
     phase_samples,
     trajectory,
     trapezoid_weights,
@@ -141,6 +142,26 @@ def test_a_motion_without_a_flight_has_no_flight_samples(db: MotionDatabase) -> 
     assert len(standing.phases) == 1 and problem.flights == 0
     assert bool((problem.flight_phase == -1).all()) and not bool(problem.flight.any())
     assert problem.velocity_stencil.shape == (0, 2, 3)
+
+
+def test_the_initial_root_stays_within_reach_of_the_planted_feet(
+    db: MotionDatabase, spec: JobSpec
+) -> None:
+    """The initial guess's root keeps each stance's offset from its feet (blending from
+    the start pose's to the end pose's): the legs reach their targets from the first
+    guess on, where a straight line from start to end left them 33 cm short on 13_11."""
+    problem = build_problem(db, spec)
+    times = problem.times.numpy()
+    start, end = problem.start[0, :3].numpy(), problem.end[0, :3].numpy()
+    path = initial_root_path(spec, times, start, end)
+    np.testing.assert_allclose(path[0], start, atol=1e-12)
+    np.testing.assert_allclose(path[-1], end, atol=1e-12)
+    lift_off, touchdown = int(problem.lift_off[0]), int(problem.touchdown[0])
+    flight = path[lift_off : touchdown + 1, [0, 2]]
+    steps = np.diff(flight, axis=0) / np.diff(times[lift_off : touchdown + 1])[:, None]
+    np.testing.assert_allclose(steps, steps[0:1].repeat(len(steps), 0), atol=1e-9)  # linear
+    motion = trajectory(problem, problem.initial)
+    assert float(motion.reach_excess.max()) < 0.01
 
 
 def test_flight_is_ballistic_and_starts_at_the_stance_motion(
