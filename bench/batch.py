@@ -18,11 +18,9 @@ import platform
 import time
 from pathlib import Path
 
-import torch
-
+from bench.common import single_thread_database
 from bench.synthesis import jump_spec
 from schemas.spec import JobSpec
-from solver.database import MotionDatabase
 from solver.synthesis import SynthesisResult, synthesize
 
 RESULTS = Path(__file__).parent / "results"
@@ -57,12 +55,8 @@ def final_objectives(results: list[SynthesisResult]) -> list[float]:
 
 
 def main() -> None:
-    torch.set_num_threads(1)
-    mocap = os.environ.get("LOWDIM_MOCAP_DIR")
-    if not mocap:
-        raise SystemExit("set LOWDIM_MOCAP_DIR to the motion-capture folder")
     iterations = int(os.environ.get("LOWDIM_BENCH_ITERATIONS", "150"))
-    db = MotionDatabase(Path(mocap), cache_dir=os.environ.get("LOWDIM_CACHE_DIR"))
+    db = single_thread_database()
     base = jump_spec(db, 3600.0)
     specs = [variant(base, i, iterations) for i in range(JOBS)]
     started = time.perf_counter()

@@ -24,8 +24,7 @@ import platform
 import time
 from pathlib import Path
 
-import torch
-
+from bench.common import single_thread_database
 from schemas.spec import BasisChoice
 from solver.body import build_body
 from solver.bvh import write_bvh
@@ -123,12 +122,8 @@ def main() -> None:
     parser.add_argument("--dims", default="7", help="components of the space, or 'full'")
     parser.add_argument("--prior", type=float, default=1.0, help="prior weight wP")
     args = parser.parse_args()
-    torch.set_num_threads(1)
-    mocap = os.environ.get("LOWDIM_MOCAP_DIR")
-    if not mocap:
-        raise SystemExit("set LOWDIM_MOCAP_DIR to the motion-capture folder")
     seconds = float(os.environ.get("LOWDIM_BENCH_SECONDS", "900"))
-    db = MotionDatabase(Path(mocap), cache_dir=os.environ.get("LOWDIM_CACHE_DIR"))
+    db = single_thread_database()
     forward, jumps = jump_clips(db)
     clips = args.clips or forward
     unknown = sorted(set(clips) - set(forward))

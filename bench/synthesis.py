@@ -29,6 +29,7 @@ from pathlib import Path
 
 import torch
 
+from bench.common import single_thread_database
 from schemas.spec import BasisChoice, JobSpec
 from solver.body import build_body
 from solver.check import check_motion
@@ -103,12 +104,8 @@ def evaluation_profile(db: MotionDatabase, spec: JobSpec) -> dict[str, float]:
 
 
 def main() -> None:
-    torch.set_num_threads(1)
-    mocap = os.environ.get("LOWDIM_MOCAP_DIR")
-    if not mocap:
-        raise SystemExit("set LOWDIM_MOCAP_DIR to the motion-capture folder")
     seconds = float(os.environ.get("LOWDIM_BENCH_SECONDS", "240"))
-    db = MotionDatabase(Path(mocap), cache_dir=os.environ.get("LOWDIM_CACHE_DIR"))
+    db = single_thread_database()
     spec = jump_spec(db, seconds)
     profile = evaluation_profile(db, spec)
     print(f"{spec.name}: {int(profile['unknowns'])} unknowns, {int(profile['samples'])} samples")
