@@ -56,8 +56,10 @@ def local_rotations(skeleton: Skeleton, channels: Tensor) -> Tensor:
             [skeleton.rotation_channel_indices(j) for j in joints], device=channels.device
         )
         R = euler_to_matrix(channels[..., index], order)  # (..., len(joints), 3, 3)
-        for n, j in enumerate(joints):
-            by_joint[j] = R[..., n, :, :]
+        # One unbind, not a select per joint: each select's backward fills a zero tensor
+        # of all the joints (42 of them took half of a batch of 16 jumps' gradient).
+        for j, rotation in zip(joints, R.unbind(-3), strict=True):
+            by_joint[j] = rotation
     return torch.stack([r for r in by_joint if r is not None], dim=-3)
 
 
