@@ -116,12 +116,12 @@ def flight_constraints(
 def height_constraint(
     problem: Problem, dynamics: InverseDynamicsResult
 ) -> tuple[Tensor, list[str]]:
-    target = problem.spec.controls.jump_height_m
-    if target is None or not bool(problem.flight.any()):
+    # One structure asks a height of every job or of none (solver.problem.structure_key).
+    if problem.spec.controls.jump_height_m is None or not bool(problem.flight.any()):
         return dynamics.root_force[:, :0, 0], []
     height = momentum(problem.body, dynamics.kinematics).com[:, problem.flight, 1]
     soft_max = torch.logsumexp(SOFTMAX_SHARPNESS * height, dim=-1) / SOFTMAX_SHARPNESS
-    return (soft_max - target)[:, None], ["jump_height"]
+    return (soft_max - problem.jump_height.to(soft_max.dtype))[:, None], ["jump_height"]
 
 
 def ground_constraints(

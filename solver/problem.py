@@ -139,7 +139,8 @@ class Problem:
     the mean pose outside the space halfway through the motion, outside_drift:
     ``(B', n)`` its change from the start to the end (module doc); torque_limits: the
     limited joints and their limits; key_poses: ``(B', P, C)`` channels of the spec's
-    key poses; key_spline: ``(P, K)`` the spline's evaluation rows at their times.
+    key poses; key_spline: ``(P, K)`` the spline's evaluation rows at their times;
+    jump_height: ``(B',)`` metres, the requested peak COM height (NaN: none).
 
     ``B'`` is 1 for one job's problem and B for a stack of jobs of one structure
     (:func:`stack_problems`), which differ only in those per-job fields; everything else
@@ -180,6 +181,7 @@ class Problem:
     torque_limits: TorqueLimits
     key_poses: Tensor
     key_spline: Tensor
+    jump_height: Tensor
 
     @property
     def jobs(self) -> int:
@@ -596,6 +598,7 @@ PER_JOB_FIELDS = (
     "mean_outside",
     "outside_drift",
     "key_poses",
+    "jump_height",
 )
 
 
@@ -626,14 +629,16 @@ def stack_problems(problems: list[Problem]) -> Problem:
         mean_outside=cat("mean_outside"),
         outside_drift=cat("outside_drift"),
         key_poses=cat("key_poses"),
+        jump_height=cat("jump_height"),
     )
 
 
 def structure_key(spec: JobSpec) -> str:
     """Specs with one key build problems that differ only in :data:`PER_JOB_FIELDS`
     (foot targets and facing, start and end poses): the character and its mass, the
-    basis, the contact schedule with its durations, the controls, weights and solver
-    options but the time limit."""
+    basis, the contact schedule with its durations, whether a jump height is asked (its
+    value is per job), weights and solver options but the time limit. (The jump's
+    length and turn are not solver inputs: the contacts and poses carry them.)"""
     structure = {
         "character": spec.character.model_dump(mode="json"),
         "basis": spec.basis.model_dump(mode="json"),
@@ -642,7 +647,7 @@ def structure_key(spec: JobSpec) -> str:
             for p in spec.phases
         ],
         "key_poses": [k.time for k in spec.key_poses],
-        "controls": spec.controls.model_dump(mode="json"),
+        "jump_height": spec.controls.jump_height_m is not None,
         "weights": spec.weights.model_dump(mode="json"),
         "solver": spec.solver.model_dump(mode="json", exclude={"time_limit_s"}),
     }
@@ -719,6 +724,9 @@ def build_problem(db: MotionDatabase, spec: JobSpec) -> Problem:
         mean_outside=float_tensor(outside_part(basis, 0.5 * (start + end)))[None],
         outside_drift=float_tensor(outside_part(basis, end - start))[None],
         torque_limits=torque_limits(skeleton, record.convention, spec.character.mass_kg),
+        jump_height=float_tensor(
+            [math.nan if spec.controls.jump_height_m is None else spec.controls.jump_height_m]
+        ),
         **_key_pose_fields(spec, skeleton, poses, spline),
     )
 

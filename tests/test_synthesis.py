@@ -472,11 +472,15 @@ def _moved(spec: JobSpec, dx: float) -> JobSpec:
 def test_a_stack_of_jobs_evaluates_as_each_job_alone(db: MotionDatabase, spec: JobSpec) -> None:
     from solver.problem import stack_problems, structure_key
 
-    other = _moved(spec, 0.15)
+    moved = _moved(spec, 0.15)
+    assert spec.controls.jump_height_m is not None
+    higher = spec.controls.model_copy(update={"jump_height_m": spec.controls.jump_height_m + 0.05})
+    other = moved.model_copy(update={"controls": higher})  # a per-job height: same structure
     assert structure_key(other) == structure_key(spec)
     alone = [build_problem(db, s) for s in (spec, other)]
     stack = stack_problems(alone)
     assert stack.jobs == 2 and not torch.equal(stack.targets[0], stack.targets[1])
+    assert float(stack.jump_height[1] - stack.jump_height[0]) == pytest.approx(0.05)
     generator = torch.Generator().manual_seed(3)
     x = stack.initial + 0.02 * torch.randn(stack.initial.shape, generator=generator)
     together = _Evaluator(stack, 2).evaluate(x)
@@ -490,6 +494,10 @@ def test_a_stack_of_jobs_evaluates_as_each_job_alone(db: MotionDatabase, spec: J
     )
     with pytest.raises(ValueError, match="one structure"):
         stack_problems([alone[0], build_problem(db, heavier)])
+    no_height = spec.model_copy(
+        update={"controls": spec.controls.model_copy(update={"jump_height_m": None})}
+    )
+    assert structure_key(no_height) != structure_key(spec)
 
 
 def test_a_batched_solve_equals_the_jobs_solved_one_by_one(
