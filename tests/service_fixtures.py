@@ -18,9 +18,9 @@ import httpx
 import psutil
 import psycopg
 
-from schemas.spec import BasisChoice, JobSpec
+from schemas.spec import JobSpec
 from solver.database import MotionDatabase
-from solver.sketch import spec_from_clip
+from tests.specs import sketch_13_11
 
 POSTGRES = os.environ.get("LOWDIM_TEST_POSTGRES", "postgresql://postgres@127.0.0.1:5432")
 
@@ -155,26 +155,13 @@ def wait_for(
 def quick_jump(db: MotionDatabase, seconds: float) -> JobSpec:
     """The forward jump of clip 13_11 sketched from the clip, coarse (15 samples/s,
     K = 10, output at 30 fps), under a wall-clock limit: a real solve of a few seconds."""
-    made = spec_from_clip(
-        db.load("13_11"), db.get("13_11"), BasisChoice(clips=["13_13", "13_39", "13_40"]), "13_11"
-    )
-    solver = made.solver.model_copy(
-        update={"sample_fps": 15.0, "control_points": 10, "time_limit_s": seconds}
-    )
-    return made.model_copy(update={"solver": solver, "output_fps": 30.0, "name": "quick jump"})
+    made = sketch_13_11(db, sample_fps=15.0, control_points=10, time_limit_s=seconds)
+    return made.model_copy(update={"output_fps": 30.0, "name": "quick jump"})
 
 
 def standing_still(db: MotionDatabase) -> JobSpec:
     """Half a second of 13_11's standing start sketched from the clip (one double
     support, 10 samples/s, K = 5, output at 30 fps): a solve that converges in both
     stages and passes ``lowdim check``, in seconds."""
-    made = spec_from_clip(
-        db.load("13_11").slice_frames(0, 61),
-        db.get("13_11"),
-        BasisChoice(clips=["13_13", "13_39", "13_40"]),
-        "13_11",
-    )
-    solver = made.solver.model_copy(
-        update={"sample_fps": 10.0, "control_points": 5, "time_limit_s": 120.0}
-    )
-    return made.model_copy(update={"solver": solver, "output_fps": 30.0, "name": "standing"})
+    made = sketch_13_11(db, frames=61, sample_fps=10.0, control_points=5, time_limit_s=120.0)
+    return made.model_copy(update={"output_fps": 30.0, "name": "standing"})

@@ -11,15 +11,16 @@ import numpy as np
 import pytest
 import torch
 
-from schemas.spec import BasisChoice, JobSpec
+from schemas.spec import JobSpec
 from solver.database import MotionDatabase
 from solver.feasibility import problem_conflicts, skeleton_reach
 from solver.ground import foot_geometry
 from solver.ik import leg_chain
 from solver.kinematics import forward_kinematics
 from solver.problem import build_problem
-from solver.sketch import foot_centres, spec_from_clip
+from solver.sketch import foot_centres
 from solver.synthesis import synthesize
+from tests.specs import sketch_13_11
 
 
 @pytest.fixture(scope="module")
@@ -29,12 +30,7 @@ def db(mocap_dir: Path, tmp_path_factory: pytest.TempPathFactory) -> MotionDatab
 
 @pytest.fixture(scope="module")
 def spec(db: MotionDatabase) -> JobSpec:
-    made = spec_from_clip(
-        db.load("13_11"), db.get("13_11"), BasisChoice(clips=["13_13", "13_39", "13_40"]), "13_11"
-    )
-    return made.model_copy(
-        update={"solver": made.solver.model_copy(update={"sample_fps": 15.0, "control_points": 8})}
-    )
+    return sketch_13_11(db, sample_fps=15.0, control_points=8)
 
 
 def _edited(spec: JobSpec, edit: Any) -> JobSpec:

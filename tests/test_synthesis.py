@@ -9,7 +9,7 @@ import pytest
 import torch
 from torch import Tensor
 
-from schemas.spec import BasisChoice, JobSpec
+from schemas.spec import JobSpec
 from solver.bvh import format_bvh, parse_bvh
 from solver.constraints import CLEARANCE
 from solver.database import MotionDatabase
@@ -25,8 +25,8 @@ from solver.problem import (
     trapezoid_weights,
 )
 from solver.rotation import heading_angle
-from solver.sketch import spec_from_clip
 from solver.synthesis import _Evaluator, synthesize
+from tests.specs import sketch_13_11
 
 
 @pytest.fixture(scope="module")
@@ -36,12 +36,7 @@ def db(mocap_dir, tmp_path_factory) -> MotionDatabase:
 
 @pytest.fixture(scope="module")
 def spec(db: MotionDatabase) -> JobSpec:
-    made = spec_from_clip(
-        db.load("13_11"), db.get("13_11"), BasisChoice(clips=["13_13", "13_39", "13_40"]), "13_11"
-    )
-    return made.model_copy(
-        update={"solver": made.solver.model_copy(update={"sample_fps": 15.0, "control_points": 10})}
-    )
+    return sketch_13_11(db, sample_fps=15.0, control_points=10)
 
 
 def test_differences_on_an_uneven_grid_are_exact_on_quadratics() -> None:
@@ -132,12 +127,7 @@ def test_problem_layout(db: MotionDatabase, spec: JobSpec) -> None:
 
 
 def test_a_motion_without_a_flight_has_no_flight_samples(db: MotionDatabase) -> None:
-    standing = spec_from_clip(
-        db.load("13_11").slice_frames(0, 61),
-        db.get("13_11"),
-        BasisChoice(clips=["13_13", "13_39", "13_40"]),
-        "13_11",
-    )
+    standing = sketch_13_11(db, frames=61)
     problem = build_problem(db, standing)
     assert len(standing.phases) == 1 and problem.flights == 0
     assert bool((problem.flight_phase == -1).all()) and not bool(problem.flight.any())
