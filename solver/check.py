@@ -42,6 +42,7 @@ from solver.validity import (
     ValidityReport,
     ValidityThresholds,
     frame_derivatives,
+    frame_relative_motion,
     validity_metrics,
 )
 
@@ -429,7 +430,7 @@ def _torque_check(
         raise ValueError("the skeleton's convention is unknown: no torque limits for it")
     limits = torque_limits(body.skeleton, convention.name, body.total_mass)
     q, qd, qdd = frame_derivatives(motion, cutoff_hz)
-    result = inverse_dynamics(body, q, qd, qdd)
+    result = inverse_dynamics(body, q, qd, qdd, relative=frame_relative_motion(motion, cutoff_hz))
     wrenches = ground_wrenches(body, result, schedule)
     torques = torques_with_ground(body, result, wrenches, limits.joints)
     return torque_peak(torques, limits, body.skeleton, schedule.spanning())

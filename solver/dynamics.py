@@ -73,6 +73,24 @@ class Kinematics:
 
 
 @dataclass(frozen=True)
+class RelativeMotion:
+    """Joints' rotations relative to their parents, with their angular velocities and
+    accelerations relative to the parents in the parents' frames.
+
+    joints: the skeleton joint of each of the R rows; rotation: ``(..., R, 3, 3)``;
+    omega, alpha: ``(..., R, 3)``. Given to :func:`body_kinematics` in place of the Euler
+    channels' rates (its rows must cover the :func:`dynamics_layout`), e.g. from finite
+    differences of sampled rotations (:func:`solver.rotation.rotation_rates`), which stay
+    smooth where the Euler angles lock.
+    """
+
+    joints: tuple[int, ...]
+    rotation: Tensor
+    omega: Tensor
+    alpha: Tensor
+
+
+@dataclass(frozen=True)
 class InverseDynamicsResult:
     """Residual wrench on the root and joint torques, world frame (see module doc).
 
@@ -253,15 +271,36 @@ def _cross(a: Tensor, b: Tensor) -> Tensor:
     return out
 
 
-def body_kinematics(body: Body, q: Tensor, qd: Tensor, qdd: Tensor) -> Kinematics:
+def _layout_rows(layout: DynamicsLayout, relative: RelativeMotion) -> tuple[Tensor, Tensor, Tensor]:
+    missing = set(layout.joints) - set(relative.joints)
+    if missing:
+        raise ValueError(f"the relative motions lack joints {sorted(missing)} of the layout")
+    rows = torch.tensor(
+        [relative.joints.index(j) for j in layout.joints], device=relative.rotation.device
+    )
+    return (
+        relative.rotation.index_select(-3, rows),
+        relative.omega.index_select(-2, rows),
+        relative.alpha.index_select(-2, rows),
+    )
+
+
+def body_kinematics(
+    body: Body, q: Tensor, qd: Tensor, qdd: Tensor, relative: RelativeMotion | None = None
+) -> Kinematics:
     """Outward pass: world-frame motion of every kept joint and segment centre of mass.
 
-    q, qd, qdd: ``(..., C)`` channels and their time derivatives. Rows follow
-    :func:`dynamics_layout` (``Kinematics.joints``).
+    q, qd, qdd: ``(..., C)`` channels and their time derivatives. relative: the joints'
+    relative motions; when given, the rotation channels of ``q``, ``qd``, ``qdd`` are not
+    read (the root's position channels are). Rows follow :func:`dynamics_layout`
+    (``Kinematics.joints``).
     """
     _check_state(body.skeleton, q, qd, qdd)
     layout = dynamics_layout(body)
-    R_rel, w_rel, a_rel = _relative_motions(layout, q, qd, qdd)
+    if relative is None:
+        R_rel, w_rel, a_rel = _relative_motions(layout, q, qd, qdd)
+    else:
+        R_rel, w_rel, a_rel = _layout_rows(layout, relative)
     p = list(layout.position_channels)
     offsets = layout.offsets.to(q.dtype)
     R = [R_rel[..., :1, :, :]]
@@ -320,15 +359,17 @@ def inverse_dynamics(
     qdd: Tensor,
     external: ExternalForces | None = None,
     gravity: tuple[float, float, float] = GRAVITY,
+    relative: RelativeMotion | None = None,
 ) -> InverseDynamicsResult:
     """Recursive Newton-Euler inverse dynamics of a floating-base body.
 
     q, qd, qdd: ``(..., C)`` channels (metres, radians) and their time derivatives;
-    external: optional point forces (world frame) on segments. Returns the root's
-    residual wrench and joint torques in the world frame (module doc); joints left out
-    of the layout (massless subtrees) get zero force and torque.
+    external: optional point forces (world frame) on segments; relative: the joints'
+    relative motions in place of the rotation channels' (:func:`body_kinematics`).
+    Returns the root's residual wrench and joint torques in the world frame (module
+    doc); joints left out of the layout (massless subtrees) get zero force and torque.
     """
-    k = body_kinematics(body, q, qd, qdd)
+    k = body_kinematics(body, q, qd, qdd, relative)
     layout = dynamics_layout(body)
     mass, inertia = _segment_arrays(body, layout.joints, q)
     g = torch.tensor(gravity, dtype=q.dtype, device=q.device)

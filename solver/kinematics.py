@@ -35,32 +35,37 @@ def _as_tensor(channels: Tensor | object) -> Tensor:
     return torch.as_tensor(channels, dtype=torch.float64)
 
 
-def local_rotations(skeleton: Skeleton, channels: Tensor) -> Tensor:
+def local_rotations(
+    skeleton: Skeleton, channels: Tensor, joints: tuple[int, ...] | None = None
+) -> Tensor:
     """Each joint's rotation relative to its parent.
 
-    channels: ``(..., C)`` (radians for rotation channels) -> ``(..., J, 3, 3)``.
-    Joints sharing an Euler order are converted together.
+    channels: ``(..., C)`` (radians for rotation channels) -> ``(..., J, 3, 3)``, or
+    ``(..., len(joints), 3, 3)`` for those joints only. Joints sharing an Euler order are
+    converted together.
     """
+    wanted = tuple(range(skeleton.num_joints)) if joints is None else joints
     batch = channels.shape[:-1]
     eye = torch.eye(3, dtype=channels.dtype, device=channels.device)
-    by_joint: list[Tensor | None] = [None] * skeleton.num_joints
+    by_row: list[Tensor | None] = [None] * len(wanted)
     groups: dict[str, list[int]] = {}
-    for j in range(skeleton.num_joints):
-        groups.setdefault(skeleton.rotation_order(j), []).append(j)
-    for order, joints in groups.items():
+    for row, j in enumerate(wanted):
+        groups.setdefault(skeleton.rotation_order(j), []).append(row)
+    for order, rows in groups.items():
         if not order:
-            for j in joints:
-                by_joint[j] = eye.expand((*batch, 3, 3))
+            for row in rows:
+                by_row[row] = eye.expand((*batch, 3, 3))
             continue
         index = torch.tensor(
-            [skeleton.rotation_channel_indices(j) for j in joints], device=channels.device
+            [skeleton.rotation_channel_indices(wanted[row]) for row in rows],
+            device=channels.device,
         )
-        R = euler_to_matrix(channels[..., index], order)  # (..., len(joints), 3, 3)
+        R = euler_to_matrix(channels[..., index], order)  # (..., len(rows), 3, 3)
         # One unbind, not a select per joint: each select's backward fills a zero tensor
         # of all the joints (42 of them took half of a batch of 16 jumps' gradient).
-        for j, rotation in zip(joints, R.unbind(-3), strict=True):
-            by_joint[j] = rotation
-    return torch.stack([r for r in by_joint if r is not None], dim=-3)
+        for row, rotation in zip(rows, R.unbind(-3), strict=True):
+            by_row[row] = rotation
+    return torch.stack([r for r in by_row if r is not None], dim=-3)
 
 
 def local_translations(skeleton: Skeleton, channels: Tensor) -> Tensor:

@@ -6,8 +6,12 @@
   residual) with the ground's reaction on the feet in stance (the Ko-Badler split of the
   root's residual wrench, as the dynamics issue has it), in units of body weight x 1 m,
   so that the weights mean the same for any body;
-* ``GA = integral (|p''|^2 + sum_i q_i''^2) dt`` (Equation 7), root acceleration in
-  units of g, angular accelerations in units of g / 1 m;
+* ``GA = integral (|p''|^2 + sum_j |alpha_j|^2) dt`` (Equation 7), root acceleration in
+  units of g, each joint's angular acceleration relative to its parent in units of
+  g / 1 m. Equation 7 sums the DOFs' second derivatives ``q_i''``; for Euler angles away
+  from gimbal lock the two differ by terms in the rates' products, but where a hip
+  flexes to 90 degrees in the file's ZXY order its other two angles swing by pi in
+  tens of milliseconds and their ``q''`` would dominate the objective;
 * ``GP = integral sum_i A_i^2 / lambda_i dt`` (Equation 8), the PCA prior.
 """
 
@@ -43,7 +47,7 @@ class ObjectiveTerms:
 
 def evaluate_dynamics(problem: Problem, motion: Trajectory) -> InverseDynamicsResult:
     """Inverse dynamics at every sample: ``(B, S, ...)`` results."""
-    return inverse_dynamics(problem.body, motion.q, motion.qd, motion.qdd)
+    return inverse_dynamics(problem.body, motion.q, motion.qd, motion.qdd, relative=motion.relative)
 
 
 @dataclass(frozen=True)
@@ -129,9 +133,9 @@ def objective_terms(
         ground = stance_ground(problem, dynamics, motion.pitch)
     torque = actuated_torques(problem, dynamics, ground.wrenches) / weight_metre
     GT = ((torque * torque).sum((-1, -2)) * dt).sum(-1)
-    rotation = torch.tensor(problem.skeleton.is_rotation_channel)
-    acc = motion.qdd / G
-    GA = (((acc[..., ~rotation] ** 2).sum(-1) + (acc[..., rotation] ** 2).sum(-1)) * dt).sum(-1)
+    root = motion.qdd[..., :3] / G
+    angular = motion.relative.alpha / G  # (B, S, R, 3) per metre
+    GA = (((root**2).sum(-1) + (angular**2).sum((-1, -2))) * dt).sum(-1)
     variances = torch.tensor(problem.basis.eigenvalues[: problem.d], dtype=motion.q.dtype)
     GP = ((motion.coefficients**2 / variances).sum(-1) * dt).sum(-1)
     w = problem.spec.weights

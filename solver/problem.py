@@ -65,7 +65,7 @@ from solver.body import Body, build_body
 from solver.check import PoseSource, database_poses, resolve_pose
 from solver.database import MotionDatabase
 from solver.differences import TIME_EPS, difference_weights
-from solver.dynamics import GRAVITY, center_of_mass
+from solver.dynamics import GRAVITY, RelativeMotion, center_of_mass, dynamics_layout
 from solver.ground import FootGeometry, foot_geometry, foot_pitch
 from solver.ik import (
     LegChain,
@@ -82,7 +82,7 @@ from solver.kinematics import forward_kinematics, local_rotations
 from solver.limits import TorqueLimits, torque_limits
 from solver.motion import Motion
 from solver.pca import Basis, build_basis
-from solver.rotation import axis_rotation, euler_alternative, matrix_to_euler
+from solver.rotation import axis_rotation, euler_alternative, matrix_to_euler, rotation_rates
 from solver.skeleton import Skeleton
 from solver.spline import UniformBSpline
 
@@ -781,8 +781,12 @@ class Trajectory:
     """The sampled motion of a batch of unknowns.
 
     coefficients: ``(B, S, d)``; q, qd, qdd: ``(B, S, C)`` channels and their finite
-    differences; reach_excess: ``(B, S, 2)`` metres the IK target is beyond the leg's
-    reach in stance (negative: within it; -1 where the foot is up);
+    differences (the rotation channels' are not used: near gimbal lock they swing);
+    relative: the moving joints' relative rotations ``(B, S, R, 3, 3)`` with their
+    angular velocities and accelerations ``(B, S, R, 3)`` from finite differences of the
+    rotation matrices (:func:`relative_motion`), what the dynamics and the objective
+    read; reach_excess: ``(B, S, 2)`` metres the IK target is beyond the leg's reach in
+    stance (negative: within it; -1 where the foot is up);
     knee_excess: ``(B, S, 2)`` radians of IK knee flexion beyond the knee limit in stance
     (negative: within it; 0 where the foot is up); velocity_gap: ``(B, F, 2, 3)`` m/s,
     the stance centre of mass's velocity (one-sided differences over stance samples) less
@@ -793,6 +797,7 @@ class Trajectory:
     q: Tensor
     qd: Tensor
     qdd: Tensor
+    relative: RelativeMotion
     reach_excess: Tensor
     knee_excess: Tensor
     velocity_gap: Tensor
@@ -850,7 +855,29 @@ def trajectory(problem: Problem, x: Tensor) -> Trajectory:
     q, violation, excess = _legs_by_ik(problem, q, swivel, pitch)
     q, gap = _ballistic_flight(problem, q)
     qd, qdd = finite_differences(problem, q)
-    return Trajectory(A, q, qd, qdd, violation, excess, gap, pitch)
+    return Trajectory(A, q, qd, qdd, relative_motion(problem, q), violation, excess, gap, pitch)
+
+
+def moving_joints(problem: Problem) -> tuple[int, ...]:
+    """The joints the dynamics needs and those the PCA space moves (the rest keep the
+    start pose's angles: no velocity, no acceleration)."""
+    channels = set(problem.basis.channel_index)
+    skeleton = problem.skeleton
+    moved = {
+        j
+        for j in range(skeleton.num_joints)
+        if channels.intersection(skeleton.rotation_channel_indices(j))
+    }
+    return tuple(sorted(moved.union(dynamics_layout(problem.body).joints)))
+
+
+def relative_motion(problem: Problem, q: Tensor) -> RelativeMotion:
+    """The moving joints' relative motions of channels ``q (B, S, C)``: rotations and
+    their finite differences (:func:`solver.rotation.rotation_rates`)."""
+    joints = moving_joints(problem)
+    R = local_rotations(problem.skeleton, q, joints)  # (B, S, R, 3, 3)
+    R_dot, R_ddot = finite_differences(problem, R)
+    return RelativeMotion(joints, R, *rotation_rates(R, R_dot, R_ddot))
 
 
 def _ballistic_flight(problem: Problem, q: Tensor) -> tuple[Tensor, Tensor]:

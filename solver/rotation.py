@@ -205,3 +205,26 @@ def heading_angle(R: Tensor) -> Tensor:
     """
     forward = R[..., :, 2]
     return _half_open(torch.atan2(forward[..., 0], forward[..., 2]))
+
+
+def _vee_of_skew_part(M: Tensor) -> Tensor:
+    """``(..., 3)`` vector of the skew-symmetric part of ``M (..., 3, 3)``."""
+    return 0.5 * torch.stack(
+        (M[..., 2, 1] - M[..., 1, 2], M[..., 0, 2] - M[..., 2, 0], M[..., 1, 0] - M[..., 0, 1]),
+        dim=-1,
+    )
+
+
+def rotation_rates(R: Tensor, R_dot: Tensor, R_ddot: Tensor) -> tuple[Tensor, Tensor]:
+    """Angular velocity and acceleration ``(..., 3)`` of a path of rotations ``R(t)``
+    ``(..., 3, 3)`` from its time derivatives ``R'`` and ``R''`` (same shape), in the
+    frame ``R`` maps into: ``[omega]x = R' R^T`` and ``[alpha]x`` the skew part of
+    ``R'' R^T`` (its other part, ``R' R'^T``, is symmetric).
+
+    The entries of ``R`` are smooth wherever the rotation is, so derivatives taken by
+    finite differences of them stay accurate where Euler angles lock (a hip flexed to
+    90 degrees in a ZXY order swings its other two angles by pi in an instant); the skew
+    parts discard what such differences leave of the non-rotational directions.
+    """
+    Rt = R.transpose(-1, -2)
+    return _vee_of_skew_part(R_dot @ Rt), _vee_of_skew_part(R_ddot @ Rt)

@@ -9,8 +9,9 @@ centre of pressure inside its support polygon. Feet must not slide while down no
 into the ground.
 
 Velocities and accelerations come from the frames by second-order central differences
-of the (unwrapped) channels. Residuals are given in percent of body weight ``M g`` for
-forces and of ``M g x 1 m`` for torques.
+of the root's position channels and of the joints' rotation matrices (not of their Euler
+angles, which swing by pi in an instant where they lock). Residuals are given in percent
+of body weight ``M g`` for forces and of ``M g x 1 m`` for torques.
 
 An acceleration whose stencil spans a change of contact measures neither regime: the
 ground force may fall to nothing at a lift-off, so the acceleration is discontinuous
@@ -33,7 +34,7 @@ from torch import Tensor
 
 from solver.body import Body
 from solver.differences import difference_weights
-from solver.dynamics import GRAVITY, inverse_dynamics, momentum
+from solver.dynamics import GRAVITY, RelativeMotion, inverse_dynamics, momentum
 from solver.ground import (
     FootGeometry,
     above_feet,
@@ -41,8 +42,10 @@ from solver.ground import (
     lifted_support,
     split_ground_wrench,
 )
+from solver.kinematics import local_rotations
 from solver.motion import Motion
 from solver.preprocess import unwrap_channels
+from solver.rotation import rotation_rates
 
 
 @dataclass(frozen=True)
@@ -193,6 +196,31 @@ def frame_derivatives(
     )  # type: ignore[return-value]
 
 
+def frame_relative_motion(motion: Motion, cutoff_hz: float | None = None) -> RelativeMotion:
+    """The joints' relative motions ``(T, J, ...)`` from the frames' rotation matrices:
+    central differences of their entries (as :func:`frame_derivatives` does the
+    channels), so that they stay smooth where the file's Euler angles lock.
+
+    cutoff_hz: low-pass the entries first (as :func:`frame_derivatives`), then take the
+    nearest rotation of each filtered matrix (its polar factor).
+    """
+    channels = torch.tensor(motion.channels, dtype=torch.float64)
+    joints = tuple(range(motion.skeleton.num_joints))
+    R = local_rotations(motion.skeleton, channels, joints).numpy()  # (T, J, 3, 3)
+    if cutoff_hz is not None:
+        b, a = butter(2, cutoff_hz, fs=motion.fps)
+        R = filtfilt(b, a, R, axis=0, padlen=min(3 * max(len(a), len(b)), motion.num_frames - 1))
+        U, _, Vt = np.linalg.svd(R)
+        R = U @ Vt  # no reflection: the filtered matrices stay near rotations
+    dt = motion.frame_time
+    R_dot = np.gradient(R, dt, axis=0, edge_order=2)
+    R_ddot = np.gradient(R_dot, dt, axis=0, edge_order=2)
+    rotation, first, second = (
+        torch.tensor(np.ascontiguousarray(x), dtype=torch.float64) for x in (R, R_dot, R_ddot)
+    )
+    return RelativeMotion(joints, rotation, *rotation_rates(rotation, first, second))
+
+
 def _polygon_margin(points: Tensor, polygon: Tensor) -> Tensor:
     """Signed distance ``(...)`` of ground points ``(..., 2)`` (x, z) inside a convex
     polygon ``(..., V, 2)`` (positive inside)."""
@@ -248,7 +276,7 @@ def validity_metrics(
             f"schedule.down must have shape ({motion.num_frames}, 2), got {schedule.down.shape}"
         )
     q, qd, qdd = frame_derivatives(motion, cutoff_hz)
-    result = inverse_dynamics(body, q, qd, qdd)
+    result = inverse_dynamics(body, q, qd, qdd, relative=frame_relative_motion(motion, cutoff_hz))
     k = result.kinematics
     mom = momentum(body, k)
     weight = body.total_mass * float(-GRAVITY[1])

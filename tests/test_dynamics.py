@@ -14,6 +14,7 @@ from solver.contacts import foot_models
 from solver.database import MotionDatabase
 from solver.dynamics import (
     ExternalForces,
+    RelativeMotion,
     body_kinematics,
     center_of_mass,
     dynamics_layout,
@@ -21,8 +22,9 @@ from solver.dynamics import (
     inverse_dynamics,
     momentum,
 )
+from solver.kinematics import local_rotations
 from solver.mjcf import body_to_mjcf, mjcf_joint_names
-from solver.rotation import euler_to_matrix, matrix_to_quaternion
+from solver.rotation import euler_to_matrix, matrix_to_quaternion, rotation_rates
 from tests.references import pinocchio_model
 
 G = np.array([0.0, -9.81, 0.0])
@@ -343,3 +345,30 @@ def test_center_of_mass_matches_pinocchio(body: Body) -> None:
                 pin_q[jm.idx_q : jm.idx_q + 4] = quat
         expected = pin.centerOfMass(model, data, pin_q)
         np.testing.assert_allclose(ours[t].numpy(), expected, atol=1e-10)
+
+
+def test_relative_motions_from_rotation_derivatives_equal_the_euler_path(body: Body) -> None:
+    """The joints' rotations differentiated as matrices (torch.func, chain rule through
+    the channels) and turned into rates by :func:`rotation_rates` drive the same inverse
+    dynamics as the Euler-axis formulas, gimbal-locked frames included."""
+    skeleton = body.skeleton
+    q, qd, qdd = random_state(body, 8, seed=9)
+
+    def rotations(x: torch.Tensor) -> torch.Tensor:
+        return local_rotations(skeleton, x)
+
+    def derivatives(x, xd, xdd):
+        jac = torch.func.jacfwd(rotations)(x)  # (J, 3, 3, C)
+        hess = torch.func.jacfwd(torch.func.jacfwd(rotations))(x)  # (J, 3, 3, C, C)
+        return jac @ xd, jac @ xdd + torch.einsum("jabmn,m,n->jab", hess, xd, xd)
+
+    R = rotations(q)
+    R_dot, R_ddot = torch.func.vmap(derivatives)(q, qd, qdd)
+    joints = tuple(range(skeleton.num_joints))
+    relative = RelativeMotion(joints, R, *rotation_rates(R, R_dot, R_ddot))
+    by_matrices = inverse_dynamics(body, q, qd, qdd, relative=relative)
+    by_euler = inverse_dynamics(body, q, qd, qdd)
+    scale = float(by_euler.joint_torque.abs().max())
+    for name in ("root_force", "root_torque", "joint_force", "joint_torque"):
+        got, expected = getattr(by_matrices, name), getattr(by_euler, name)
+        assert float((got - expected).abs().max()) <= 1e-9 * scale, name

@@ -26,6 +26,7 @@ from solver.rotation import (
     matrix_to_quaternion,
     quaternion_slerp,
     quaternion_to_matrix,
+    rotation_rates,
     wrap_angle,
 )
 
@@ -485,3 +486,45 @@ def test_slerp_gradcheck() -> None:
     t = t64([0.2, 0.5, 0.9])
     inputs = (q0.requires_grad_(True), q1.requires_grad_(True), t.requires_grad_(True))
     assert torch.autograd.gradcheck(quaternion_slerp, inputs)
+
+
+def _spin_through_lock(t: np.ndarray) -> tuple[np.ndarray, ...]:
+    """``R(t) = exp(theta(t) [u]x) R0`` with ``R0`` a ZXY gimbal-lock pose (middle angle
+    -90 degrees, a hip flexed to horizontal) and ``theta = sin(3 t)``: the rotations
+    ``(T, 3, 3)`` (scipy), and the exact ``R'``, ``R''``, ``omega = theta' u`` and
+    ``alpha = theta'' u``."""
+    u = np.array([0.3, 0.4, -0.5]) / np.linalg.norm([0.3, 0.4, -0.5])
+    K = np.array([[0, -u[2], u[1]], [u[2], 0, -u[0]], [-u[1], u[0], 0]])
+    R0 = Rotation.from_euler("ZXY", [0.2, -PI / 2, 0.1]).as_matrix()
+    theta, theta_d, theta_dd = np.sin(3 * t), 3 * np.cos(3 * t), -9 * np.sin(3 * t)
+    R = Rotation.from_rotvec(theta[:, None] * u).as_matrix() @ R0
+    R_dot = theta_d[:, None, None] * K @ R
+    R_ddot = (theta_dd[:, None, None] * K + theta_d[:, None, None] ** 2 * K @ K) @ R
+    return R, R_dot, R_ddot, theta_d[:, None] * u, theta_dd[:, None] * u
+
+
+def test_rotation_rates_of_exact_derivatives() -> None:
+    t = np.linspace(-0.5, 0.5, 41)
+    R, R_dot, R_ddot, omega, alpha = _spin_through_lock(t)
+    got_w, got_a = rotation_rates(t64(R), t64(R_dot), t64(R_ddot))
+    np.testing.assert_allclose(got_w.numpy(), omega, atol=1e-12)
+    np.testing.assert_allclose(got_a.numpy(), alpha, atol=1e-12)
+
+
+def test_rotation_rates_from_differences_pass_gimbal_lock() -> None:
+    """Central differences of the matrices' entries at 120 Hz give the angular velocity
+    and acceleration to second order through the lock, where differences of the ZXY
+    angles (what the file stores) are off by far more than the rates themselves."""
+    h = 1 / 120
+    t = np.arange(-40, 41) * h
+    R, _, _, omega, alpha = _spin_through_lock(t)
+    R_dot = np.gradient(R, h, axis=0, edge_order=2)
+    R_ddot = np.gradient(R_dot, h, axis=0, edge_order=2)
+    got_w, got_a = (x.numpy() for x in rotation_rates(t64(R), t64(R_dot), t64(R_ddot)))
+    inside = slice(2, -2)
+    assert np.abs(got_w - omega)[inside].max() < 1e-3 * np.abs(omega).max()
+    assert np.abs(got_a - alpha)[inside].max() < 1e-2 * np.abs(alpha).max()
+    # The Euler path: the ZXY angles' own differences through the same motion.
+    angles = np.unwrap(matrix_to_euler(t64(R), "ZXY").numpy(), axis=0)
+    rates = np.gradient(angles, h, axis=0, edge_order=2)
+    assert np.abs(rates).max() > 10 * np.abs(omega).max()
