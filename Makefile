@@ -4,7 +4,7 @@ VENV ?= .venv
 BIN := $(VENV)/bin
 export LOWDIM_MOCAP_DIR ?= $(abspath ../shared/mocap)
 
-.PHONY: venv test lint format bench-io bench-optimizer bench-dynamics bench-synthesis bench-groundtruth bench-dimensions bench-batch bench-service serve studio clean
+.PHONY: venv test lint format bench-io bench-optimizer bench-dynamics bench-synthesis bench-synthesis-ipopt bench-groundtruth bench-dimensions bench-batch bench-service serve studio clean
 
 $(BIN)/lowdim: pyproject.toml
 	test -x $(BIN)/python || $(PYTHON) -m venv $(VENV)
@@ -54,6 +54,9 @@ bench-dynamics: venv
 
 bench-synthesis: venv
 	$(BIN)/python -m bench.synthesis
+
+bench-synthesis-ipopt: venv
+	$(BIN)/python -m bench.ipopt_synthesis
 
 bench-groundtruth: venv
 	$(BIN)/python -m bench.groundtruth

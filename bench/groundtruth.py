@@ -84,6 +84,7 @@ def measure(
                 "iterations": s.iterations,
                 "wall_s": round(s.wall_time, 1),
                 "max_violation": s.max_violation,
+                "worst_families": worst_of(s.worst_families, spec.solver.feasibility_tolerance),
             }
             for s in result.stages
         ],
@@ -97,6 +98,12 @@ def measure(
         "check_passed": check.passed,
         "check_failures": list(check.failures),
     }
+
+
+def worst_of(families: dict[str, float], tolerance: float) -> dict[str, float]:
+    """The constraint families violated beyond ``tolerance``, worst first."""
+    broken = [(name, value) for name, value in families.items() if value > tolerance]
+    return dict(sorted(broken, key=lambda kv: -kv[1]))
 
 
 def row_key(clip: str, dims: int | None, prior: float) -> str:

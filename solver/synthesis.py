@@ -80,7 +80,7 @@ class SynthesisResult:
         return all(s.status == "converged" for s in self.stages)
 
 
-class _Evaluator:
+class StageEvaluator:
     """Trajectory, dynamics, objective and constraints of one ``x``, computed once for
     the optimizer's three callbacks on the same point."""
 
@@ -115,7 +115,7 @@ class _Evaluator:
         return self.evaluate(x)[3].ineq
 
 
-def _worst_families(cons: Constraints, job: int = 0) -> dict[str, float]:
+def worst_families(cons: Constraints, job: int = 0) -> dict[str, float]:
     """The largest violation of each constraint family of job ``job``."""
     worst: dict[str, float] = {}
     for values, families, sign in (
@@ -283,7 +283,7 @@ def solve_batch(
             should_stop=stops,
         )
         on_progress = None if callback is None else _progress_callback(callback, stage, stages)
-        evaluator = _Evaluator(stack, stage)
+        evaluator = StageEvaluator(stack, stage)
         started = time.perf_counter()
         # Stage 2 starts from stage 1's multipliers and penalty (its constraints come
         # first in stage 2's): on the 2 s jump, 3000 iterations reached 2.3e-3 so and
@@ -303,7 +303,7 @@ def solve_batch(
         wall = time.perf_counter() - started
         x = result.x.detach().clone()
         with torch.no_grad():
-            cons = _Evaluator(stack, stage).evaluate(x)[3]
+            cons = StageEvaluator(stack, stage).evaluate(x)[3]
         for job, report in enumerate(reports):
             if report and report[-1].status == "cancelled":
                 continue  # cancelled in stage 1: no stage 2 to report
@@ -315,12 +315,14 @@ def solve_batch(
                     objective=float(result.fun[job]),
                     max_violation=float(result.max_violation[job]),
                     wall_time=wall,
-                    worst_families=_worst_families(cons, job),
+                    worst_families=worst_families(cons, job),
                 )
             )
         if all(stops.cancelled):
             break
-    return [_result(problem, x[job], tuple(reports[job])) for job, problem in enumerate(problems)]
+    return [
+        job_result(problem, x[job], tuple(reports[job])) for job, problem in enumerate(problems)
+    ]
 
 
 def _progress_callback(
@@ -336,8 +338,8 @@ def unsolved_result(problem: Problem, conflicts: tuple[Conflict, ...]) -> Synthe
     stages = []
     for stage in (1, 2) if problem.spec.solver.two_stages else (2,):
         with torch.no_grad():
-            _, _, terms, cons = _Evaluator(problem, stage).evaluate(x[None])
-        worst = _worst_families(cons)
+            _, _, terms, cons = StageEvaluator(problem, stage).evaluate(x[None])
+        worst = worst_families(cons)
         stages.append(
             StageReport(
                 stage=stage,
@@ -349,13 +351,13 @@ def unsolved_result(problem: Problem, conflicts: tuple[Conflict, ...]) -> Synthe
                 worst_families=worst,
             )
         )
-    return replace(_result(problem, x, tuple(stages)), conflicts=conflicts)
+    return replace(job_result(problem, x, tuple(stages)), conflicts=conflicts)
 
 
-def _result(problem: Problem, x: Tensor, stages: tuple[StageReport, ...]) -> SynthesisResult:
+def job_result(problem: Problem, x: Tensor, stages: tuple[StageReport, ...]) -> SynthesisResult:
     """A job's result from its own problem and its unknowns ``(N,)``."""
     with torch.no_grad():
-        _, _, terms, _ = _Evaluator(problem, 2).evaluate(x[None])
+        _, _, terms, _ = StageEvaluator(problem, 2).evaluate(x[None])
     return SynthesisResult(
         spec=problem.spec,
         motion=sample_motion(problem, x, problem.spec.output_fps),

@@ -25,7 +25,7 @@ from solver.problem import (
     trapezoid_weights,
 )
 from solver.rotation import heading_angle
-from solver.synthesis import _Evaluator, synthesize
+from solver.synthesis import StageEvaluator, synthesize
 from tests.specs import sketch_13_11
 
 
@@ -190,7 +190,7 @@ def test_ground_clearance_is_each_joint_centres_height_above_the_ground(
     x = problem.initial.clone()
     root = problem.sizes()["coefficients"]
     x[0, root + 1 : root + 3 * problem.control_points : 3] -= 1.0  # sink the root a metre
-    motion, dynamics, _, cons = _Evaluator(problem, stage=1).evaluate(x)
+    motion, dynamics, _, cons = StageEvaluator(problem, stage=1).evaluate(x)
     rows = [i for i, f in enumerate(cons.ineq_families) if f == "ground_clearance"]
     feet = {f.joint for f in problem.feet}
     below = set(feet)
@@ -206,13 +206,13 @@ def test_ground_clearance_is_each_joint_centres_height_above_the_ground(
         atol=1e-12,
     )
     assert float(cons.ineq[0, rows].max()) > 0  # the sunk root violates it
-    stage2 = _Evaluator(problem, stage=2).evaluate(x)[3]
+    stage2 = StageEvaluator(problem, stage=2).evaluate(x)[3]
     assert stage2.ineq_families[: len(cons.ineq_families)] == cons.ineq_families
 
 
 def test_evaluator_computes_each_point_once(db: MotionDatabase, spec: JobSpec) -> None:
     problem = build_problem(db, spec)
-    evaluator = _Evaluator(problem, stage=2)
+    evaluator = StageEvaluator(problem, stage=2)
     x = problem.initial.clone().requires_grad_(True)
     f, eq, ineq = evaluator.fun(x), evaluator.eq(x), evaluator.ineq(x)
     assert evaluator.evaluate(x)[2].total is f
@@ -228,7 +228,7 @@ def test_a_short_solve_improves_on_the_initial_guess(db: MotionDatabase, spec: J
     )
     problem = build_problem(db, quick)
     with torch.no_grad():
-        start = _Evaluator(problem, 1).evaluate(problem.initial)
+        start = StageEvaluator(problem, 1).evaluate(problem.initial)
     initial_violation = float(torch.cat((start[3].eq.abs(), start[3].ineq.clamp_min(0)), -1).max())
     result = synthesize([quick], db)[0]
     assert [s.stage for s in result.stages] == [1, 2]
@@ -473,9 +473,9 @@ def test_a_stack_of_jobs_evaluates_as_each_job_alone(db: MotionDatabase, spec: J
     assert float(stack.jump_height[1] - stack.jump_height[0]) == pytest.approx(0.05)
     generator = torch.Generator().manual_seed(3)
     x = stack.initial + 0.02 * torch.randn(stack.initial.shape, generator=generator)
-    together = _Evaluator(stack, 2).evaluate(x)
+    together = StageEvaluator(stack, 2).evaluate(x)
     for job, problem in enumerate(alone):
-        one = _Evaluator(problem, 2).evaluate(x[job : job + 1])
+        one = StageEvaluator(problem, 2).evaluate(x[job : job + 1])
         assert torch.allclose(together[2].total[job], one[2].total[0], rtol=1e-12)
         assert torch.allclose(together[3].eq[job], one[3].eq[0], rtol=1e-10, atol=1e-12)
         assert torch.allclose(together[3].ineq[job], one[3].ineq[0], rtol=1e-10, atol=1e-12)
@@ -554,7 +554,7 @@ def test_key_poses_constrain_the_coefficients_at_their_times(
     index = list(problem.basis.channel_index)
     wanted = (pose[index] - u.mean[0].numpy()) @ problem.basis.B
     assert np.allclose(residual[0].numpy(), reference - wanted, atol=1e-10)
-    assert "key_pose" in _Evaluator(problem, 1).evaluate(x)[3].eq_families
+    assert "key_pose" in StageEvaluator(problem, 1).evaluate(x)[3].eq_families
 
 
 def test_a_lifted_heel_keeps_the_toe_on_its_target(db: MotionDatabase, spec: JobSpec) -> None:
