@@ -12,18 +12,14 @@ one run, the machine's load varies. Writes ``bench/results/batch.json``.
 
 from __future__ import annotations
 
-import json
 import os
-import platform
 import time
-from pathlib import Path
 
-from bench.common import single_thread_database
+from bench.common import single_thread_database, single_thread_machine, write_results
 from bench.synthesis import jump_spec
 from schemas.spec import JobSpec
 from solver.synthesis import SynthesisResult, synthesize
 
-RESULTS = Path(__file__).parent / "results"
 JOBS = 16
 
 
@@ -74,9 +70,8 @@ def main() -> None:
     print(f"  one after another:  {alone_s:7.1f} s")
     print(f"  speed-up:           {alone_s / batched_s:7.2f}x")
     print(f"  largest relative objective difference batch vs alone: {max(gaps):.2e}")
-    RESULTS.mkdir(exist_ok=True)
     out = {
-        "machine": {"platform": platform.platform(), "cpus": os.cpu_count(), "torch_threads": 1},
+        "machine": single_thread_machine(),
         "jobs": JOBS,
         "iterations_per_stage": iterations,
         "batched_s": batched_s,
@@ -88,8 +83,7 @@ def main() -> None:
             "one_by_one": final_objectives(alone),
         },
     }
-    (RESULTS / "batch.json").write_text(json.dumps(out, indent=2) + "\n", encoding="utf-8")
-    print(f"wrote {RESULTS / 'batch.json'}")
+    write_results("batch.json", out)
 
 
 if __name__ == "__main__":

@@ -2,7 +2,9 @@
 
 from __future__ import annotations
 
+import json
 import os
+import platform
 from pathlib import Path
 
 import torch
@@ -18,3 +20,20 @@ def single_thread_database() -> MotionDatabase:
     if not mocap:
         raise SystemExit("set LOWDIM_MOCAP_DIR to the motion-capture folder")
     return MotionDatabase(Path(mocap), cache_dir=os.environ.get("LOWDIM_CACHE_DIR"))
+
+
+RESULTS = Path(__file__).parent / "results"
+
+
+def single_thread_machine() -> dict[str, object]:
+    """What a one-thread solver benchmark ran on, for its results file."""
+    return {"platform": platform.platform(), "cpus": os.cpu_count(), "torch_threads": 1}
+
+
+def write_results(name: str, out: dict[str, object]) -> Path:
+    """Write ``out`` to ``bench/results/NAME`` (JSON) and say where."""
+    RESULTS.mkdir(exist_ok=True)
+    path = RESULTS / name
+    path.write_text(json.dumps(out, indent=2) + "\n", encoding="utf-8")
+    print(f"wrote {path}")
+    return path

@@ -20,11 +20,10 @@ from __future__ import annotations
 import argparse
 import json
 import os
-import platform
 import time
 from pathlib import Path
 
-from bench.common import single_thread_database
+from bench.common import single_thread_database, single_thread_machine
 from schemas.spec import BasisChoice
 from solver.body import build_body
 from solver.bvh import write_bvh
@@ -151,7 +150,7 @@ def save_row(row: dict[str, object], seconds: float) -> None:
     rows = {r["key"]: r for r in saved["rows"] if "key" in r}
     rows[str(row["key"])] = {**row, "time_limit_s": seconds}
     out = {
-        "machine": {"platform": platform.platform(), "cpus": os.cpu_count(), "torch_threads": 1},
+        "machine": single_thread_machine(),
         "rows": [rows[c] for c in sorted(rows)],
     }
     path.write_text(json.dumps(out, indent=2) + "\n", encoding="utf-8")

@@ -14,19 +14,16 @@ wall time, objective and largest violation, and ``lowdim check`` of both motions
 
 from __future__ import annotations
 
-import json
 import os
-import platform
 import time
 from dataclasses import dataclass
-from pathlib import Path
 
 import numpy as np
 import torch
 from torch import Tensor
 
-from bench.common import single_thread_database
-from bench.synthesis import jump_spec
+from bench.common import single_thread_database, single_thread_machine, write_results
+from bench.synthesis import jump_spec, print_stage
 from solver.body import build_body
 from solver.check import CheckReport, check_motion
 from solver.database import MotionDatabase
@@ -40,7 +37,6 @@ from solver.synthesis import (
     worst_families,
 )
 
-RESULTS = Path(__file__).parent / "results"
 Array = np.ndarray
 
 
@@ -158,12 +154,7 @@ def summary(
     name: str, result: SynthesisResult, wall: float, check: CheckReport
 ) -> dict[str, object]:
     for s in result.stages:
-        worst = max(s.worst_families.items(), key=lambda kv: kv[1], default=("-", 0.0))
-        print(
-            f"{name:7s} stage {s.stage}: {s.status[:40]:40s} {s.iterations:5d} it "
-            f"{s.wall_time:7.1f} s  objective {s.objective:9.4g}  "
-            f"max violation {s.max_violation:.2e} ({worst[0]})"
-        )
+        print_stage(s, f"{name:7s} ")
     print(f"{name:7s} total {wall:.1f} s, check {'passed' if check.passed else 'FAILED'}")
     return {
         "stages": [
@@ -208,17 +199,14 @@ def main() -> None:
     assert isinstance(ours, dict) and isinstance(theirs, dict)
     ratio = float(ours["wall_s"]) / max(float(theirs["wall_s"]), 1e-9)
     print(f"wall time lowdim / IPOPT: {ratio:.2f}")
-    RESULTS.mkdir(exist_ok=True)
     out = {
-        "machine": {"platform": platform.platform(), "cpus": os.cpu_count(), "torch_threads": 1},
+        "machine": single_thread_machine(),
         "spec": spec.name,
         "time_limit_s": seconds,
         "solvers": rows,
         "wall_ratio_lowdim_over_ipopt": ratio,
     }
-    path = RESULTS / "ipopt_synthesis.json"
-    path.write_text(json.dumps(out, indent=2) + "\n", encoding="utf-8")
-    print(f"wrote {path}")
+    write_results("ipopt_synthesis.json", out)
 
 
 if __name__ == "__main__":

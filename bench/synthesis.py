@@ -19,17 +19,14 @@ Times are wall-clock on this machine and vary with its load.
 
 from __future__ import annotations
 
-import json
 import os
-import platform
 import time
 from collections.abc import Callable
 from dataclasses import asdict
-from pathlib import Path
 
 import torch
 
-from bench.common import single_thread_database
+from bench.common import single_thread_database, single_thread_machine, write_results
 from schemas.spec import BasisChoice, JobSpec
 from solver.body import build_body
 from solver.check import check_motion
@@ -38,9 +35,8 @@ from solver.database import MotionDatabase
 from solver.objective import evaluate_dynamics, objective_terms, stance_ground
 from solver.problem import build_problem, trajectory
 from solver.sketch import spec_from_clip
-from solver.synthesis import synthesize
+from solver.synthesis import StageReport, synthesize
 
-RESULTS = Path(__file__).parent / "results"
 CLIP, BASIS, DIMS, DURATION = "13_11", ["13_13", "13_39", "13_40"], 7, 2.0
 REPEATS = 5
 
@@ -57,6 +53,16 @@ def jump_spec(db: MotionDatabase, seconds: float) -> JobSpec:
             "phases": [first, *phases[1:]],
             "solver": made.solver.model_copy(update={"time_limit_s": seconds}),
         }
+    )
+
+
+def print_stage(s: StageReport, prefix: str = "") -> None:
+    """One line: the stage's status, iterations, time, objective and worst violation."""
+    worst = max(s.worst_families.items(), key=lambda kv: kv[1], default=("-", 0.0))
+    print(
+        f"{prefix}stage {s.stage}: {s.status[:40]:14s} {s.iterations:5d} iterations "
+        f"{s.wall_time:7.1f} s  objective {s.objective:9.4g}  "
+        f"max violation {s.max_violation:.2e} ({worst[0]})"
     )
 
 
@@ -120,12 +126,7 @@ def main() -> None:
     check = check_motion(result.motion, spec, body, db=db)
     stages = [asdict(s) for s in result.stages]
     for s in result.stages:
-        worst = max(s.worst_families.items(), key=lambda kv: kv[1], default=("-", 0.0))
-        print(
-            f"stage {s.stage}: {s.status:11s} {s.iterations:5d} iterations "
-            f"{s.wall_time:7.1f} s  objective {s.objective:9.4g}  "
-            f"max violation {s.max_violation:.2e} ({worst[0]})"
-        )
+        print_stage(s)
     print(f"total {wall:.1f} s, converged: {result.converged}")
     rows = [
         {"metric": r.metric, "value": r.value, "limit": r.limit, "unit": r.unit}
@@ -136,9 +137,8 @@ def main() -> None:
             f"  {row['metric']:28s} {row['value']:10.4g}  (limit {row['limit']:.4g} {row['unit']})"
         )
     print(f"check passed: {check.passed}")
-    RESULTS.mkdir(exist_ok=True)
     out = {
-        "machine": {"platform": platform.platform(), "cpus": os.cpu_count(), "torch_threads": 1},
+        "machine": single_thread_machine(),
         "spec": spec.name,
         "time_limit_s": seconds,
         "evaluation": profile,
@@ -148,9 +148,7 @@ def main() -> None:
         "objective_terms": result.terms,
         "check": {"passed": check.passed, "rows": rows, "failures": list(check.failures)},
     }
-    path = RESULTS / "synthesis.json"
-    path.write_text(json.dumps(out, indent=2) + "\n", encoding="utf-8")
-    print(f"wrote {path}")
+    write_results("synthesis.json", out)
 
 
 if __name__ == "__main__":
