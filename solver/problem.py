@@ -859,8 +859,8 @@ def trajectory(problem: Problem, x: Tensor) -> Trajectory:
 
 
 def moving_joints(problem: Problem) -> tuple[int, ...]:
-    """The joints the dynamics needs and those the PCA space moves (the rest keep the
-    start pose's angles: no velocity, no acceleration)."""
+    """The joints the dynamics needs and those the PCA space moves (the others' angles
+    are held constant: no velocity, no acceleration)."""
     channels = set(problem.basis.channel_index)
     skeleton = problem.skeleton
     moved = {
