@@ -4,12 +4,20 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
+import torch
+from scipy.spatial.transform import Rotation
 
 from solver.body import build_body
 from solver.database import MotionDatabase
 from solver.dynamics import GRAVITY
+from solver.rotation import matrix_to_euler
 from solver.sketch import sketch_clip
-from solver.validity import ContactSchedule, ValidityThresholds, validity_metrics
+from solver.validity import (
+    ContactSchedule,
+    ValidityThresholds,
+    frame_relative_motion,
+    validity_metrics,
+)
 
 JUMPS = ["13_11", "13_13", "13_39", "16_01", "91_46", "91_51"]
 
@@ -126,3 +134,33 @@ def test_an_impulse_at_lift_off_is_measured(db: MotionDatabase) -> None:
     # without the instant of the change, halfway between the frames: the same here
     halfway = validity_metrics(motion, body, ContactSchedule(schedule.down))
     assert halfway.velocity_jump_mps == pytest.approx(0.3, abs=1e-9)
+
+
+@pytest.mark.parametrize(("cutoff_hz", "tolerance"), [(None, 1e-4), (10.0, 5e-3)])
+def test_frame_rates_pass_the_hips_gimbal_lock(
+    db: MotionDatabase, cutoff_hz: float | None, tolerance: float
+) -> None:
+    """A thigh spun at a constant rate through its ZXY gimbal lock (flexed to -90 deg),
+    written as the file's Euler angles: the rates from the frames' rotation matrices are
+    that constant rate and no angular acceleration, filtered or not, and the rotations
+    stay rotations."""
+    motion, _ = frozen_pose_motion(db, "13_11", 121, lambda t: 0.0 * t)
+    skeleton = motion.skeleton
+    hip = skeleton.index("lThigh")
+    assert skeleton.rotation_order(hip) == "ZXY"
+    t = np.arange(motion.num_frames) * motion.frame_time - 0.5
+    w = np.array([0.4, -0.3, 1.2])  # rad/s, in the pelvis frame
+    R0 = Rotation.from_euler("ZXY", [0.1, -np.pi / 2, 0.2]).as_matrix()
+    R = Rotation.from_rotvec(t[:, None] * w).as_matrix() @ R0
+    channels = motion.channels.copy()
+    index = list(skeleton.rotation_channel_indices(hip))
+    channels[:, index] = matrix_to_euler(torch.tensor(R), "ZXY").numpy()
+    relative = frame_relative_motion(motion.replace(channels=channels), cutoff_hz)
+    row = relative.joints.index(hip)
+    inside = slice(10, -10)  # the filter's and the one-sided differences' ends
+    omega, alpha = relative.omega[inside, row].numpy(), relative.alpha[inside, row].numpy()
+    np.testing.assert_allclose(omega, np.tile(w, (len(omega), 1)), atol=tolerance)
+    np.testing.assert_allclose(alpha, 0.0, atol=20 * tolerance)
+    rotation = relative.rotation[:, row]
+    eye = torch.eye(3, dtype=rotation.dtype).expand_as(rotation)
+    assert float((rotation @ rotation.transpose(-1, -2) - eye).abs().max()) < 1e-12
