@@ -30,7 +30,7 @@ from torch import Tensor
 from schemas.spec import JobSpec, PoseRef
 from solver.body import Body
 from solver.database import ClipNotFoundError, MotionDatabase, find_convention
-from solver.dynamics import InverseDynamicsResult, inverse_dynamics, momentum
+from solver.dynamics import InverseDynamicsResult, momentum
 from solver.ground import FootWrenches, foot_geometry, lifted_support, split_ground_wrench
 from solver.limits import JointRole, TorqueLimits, torque_limits
 from solver.motion import Motion
@@ -41,8 +41,7 @@ from solver.validity import (
     ContactSchedule,
     ValidityReport,
     ValidityThresholds,
-    frame_derivatives,
-    frame_relative_motion,
+    frame_inverse_dynamics,
     validity_metrics,
 )
 
@@ -429,8 +428,7 @@ def _torque_check(
     if convention is None:
         raise ValueError("the skeleton's convention is unknown: no torque limits for it")
     limits = torque_limits(body.skeleton, convention.name, body.total_mass)
-    q, qd, qdd = frame_derivatives(motion, cutoff_hz)
-    result = inverse_dynamics(body, q, qd, qdd, relative=frame_relative_motion(motion, cutoff_hz))
+    result = frame_inverse_dynamics(body, motion, cutoff_hz)
     wrenches = ground_wrenches(body, result, schedule)
     torques = torques_with_ground(body, result, wrenches, limits.joints)
     return torque_peak(torques, limits, body.skeleton, schedule.spanning())

@@ -34,7 +34,13 @@ from torch import Tensor
 
 from solver.body import Body
 from solver.differences import difference_weights
-from solver.dynamics import GRAVITY, RelativeMotion, inverse_dynamics, momentum
+from solver.dynamics import (
+    GRAVITY,
+    InverseDynamicsResult,
+    RelativeMotion,
+    inverse_dynamics,
+    momentum,
+)
 from solver.ground import (
     FootGeometry,
     above_feet,
@@ -184,16 +190,27 @@ def frame_derivatives(
     """
     values = unwrap_channels(motion).channels
     if cutoff_hz is not None:
-        b, a = butter(2, cutoff_hz, fs=motion.fps)
-        values = filtfilt(
-            b, a, values, axis=0, padlen=min(3 * max(len(a), len(b)), motion.num_frames - 1)
-        )
-    dt = motion.frame_time
-    qd = np.gradient(values, dt, axis=0, edge_order=2)
-    qdd = np.gradient(qd, dt, axis=0, edge_order=2)
-    return tuple(
-        torch.tensor(np.ascontiguousarray(a), dtype=torch.float64) for a in (values, qd, qdd)
-    )  # type: ignore[return-value]
+        values = _low_pass(values, cutoff_hz, motion.fps)
+    return _with_derivatives(values, motion.frame_time)
+
+
+def _low_pass(values: np.ndarray, cutoff_hz: float, fps: float) -> np.ndarray:
+    """``values (T, ...)`` through a 4th-order zero-phase Butterworth along the frames."""
+    b, a = butter(2, cutoff_hz, fs=fps)
+    padlen = min(3 * max(len(a), len(b)), values.shape[0] - 1)
+    filtered: np.ndarray = filtfilt(b, a, values, axis=0, padlen=padlen)
+    return filtered
+
+
+def _with_derivatives(values: np.ndarray, dt: float) -> tuple[Tensor, Tensor, Tensor]:
+    """``values (T, ...)`` and their first and second central differences (one-sided,
+    second order, at the ends), as float64 tensors."""
+    first = np.gradient(values, dt, axis=0, edge_order=2)
+    second = np.gradient(first, dt, axis=0, edge_order=2)
+    x, xd, xdd = (
+        torch.tensor(np.ascontiguousarray(v), dtype=torch.float64) for v in (values, first, second)
+    )
+    return x, xd, xdd
 
 
 def frame_relative_motion(motion: Motion, cutoff_hz: float | None = None) -> RelativeMotion:
@@ -208,17 +225,19 @@ def frame_relative_motion(motion: Motion, cutoff_hz: float | None = None) -> Rel
     joints = tuple(range(motion.skeleton.num_joints))
     R = local_rotations(motion.skeleton, channels, joints).numpy()  # (T, J, 3, 3)
     if cutoff_hz is not None:
-        b, a = butter(2, cutoff_hz, fs=motion.fps)
-        R = filtfilt(b, a, R, axis=0, padlen=min(3 * max(len(a), len(b)), motion.num_frames - 1))
-        U, _, Vt = np.linalg.svd(R)
+        U, _, Vt = np.linalg.svd(_low_pass(R, cutoff_hz, motion.fps))
         R = U @ Vt  # no reflection: the filtered matrices stay near rotations
-    dt = motion.frame_time
-    R_dot = np.gradient(R, dt, axis=0, edge_order=2)
-    R_ddot = np.gradient(R_dot, dt, axis=0, edge_order=2)
-    rotation, first, second = (
-        torch.tensor(np.ascontiguousarray(x), dtype=torch.float64) for x in (R, R_dot, R_ddot)
-    )
+    rotation, first, second = _with_derivatives(R, motion.frame_time)
     return RelativeMotion(joints, rotation, *rotation_rates(rotation, first, second))
+
+
+def frame_inverse_dynamics(
+    body: Body, motion: Motion, cutoff_hz: float | None = None
+) -> InverseDynamicsResult:
+    """Inverse dynamics at every frame ``(T, ...)``: the root from its channels'
+    differences, the joints from their rotation matrices' (:func:`frame_relative_motion`)."""
+    q, qd, qdd = frame_derivatives(motion, cutoff_hz)
+    return inverse_dynamics(body, q, qd, qdd, relative=frame_relative_motion(motion, cutoff_hz))
 
 
 def _polygon_margin(points: Tensor, polygon: Tensor) -> Tensor:
@@ -275,8 +294,7 @@ def validity_metrics(
         raise ValueError(
             f"schedule.down must have shape ({motion.num_frames}, 2), got {schedule.down.shape}"
         )
-    q, qd, qdd = frame_derivatives(motion, cutoff_hz)
-    result = inverse_dynamics(body, q, qd, qdd, relative=frame_relative_motion(motion, cutoff_hz))
+    result = frame_inverse_dynamics(body, motion, cutoff_hz)
     k = result.kinematics
     mom = momentum(body, k)
     weight = body.total_mass * float(-GRAVITY[1])
