@@ -415,16 +415,25 @@ def sibling_joints(n: int) -> Iterator[str]:
 _CHILD = """
 import resource, sys, time
 from solver.bvh import BVHError, read_bvh
+path = sys.argv[1]
 before = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
-start = time.perf_counter()
-try:
-    read_bvh(sys.argv[1])
-    print("PARSED")
-except BVHError as exc:
-    print("BVHError", exc.line, exc.message)
-elapsed = time.perf_counter() - start
-grown = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss - before
-print(f"elapsed {elapsed:.3f} grown_kib {grown}")
+reader, reference = [], []
+for _ in range(3):
+    start = time.perf_counter()
+    try:
+        read_bvh(path)
+        print("PARSED")
+    except BVHError as exc:
+        error = f"BVHError {exc.line} {exc.message}"
+    reader.append(time.perf_counter() - start)
+    if not reference:
+        grown = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss - before
+    start = time.perf_counter()
+    with open(path, "rb") as handle:
+        handle.read().decode("utf-8").splitlines()
+    reference.append(time.perf_counter() - start)
+print(error)
+print(f"reader {min(reader):.3f} reference {min(reference):.3f} grown_kib {grown}")
 """
 
 
@@ -455,13 +464,19 @@ def test_a_million_joints_is_stopped_fast(
     out = done.stdout
     assert done.returncode == 0 and out.startswith("BVHError"), out + done.stderr
     assert re.search(pattern, out), out
-    elapsed = float(re.search(r"elapsed (\S+)", out).group(1))  # type: ignore[union-attr]
+    # The error is raised at the joint past the limit, not after the whole file.
+    line = int(re.search(r"BVHError (\d+)", out).group(1))  # type: ignore[union-attr]
+    assert line < 3 * 1024, out
+    times = re.search(r"reader (\S+) reference (\S+)", out)
+    assert times is not None, out
+    reader, reference = float(times.group(1)), float(times.group(2))
     grown = int(re.search(r"grown_kib (\d+)", out).group(1)) * 1024  # type: ignore[union-attr]
-    # Measured: 0.3 s (up to 2 s on a loaded machine with a larger layout) and 5-6x the
-    # file size, all of it the decoded text and its list of lines: the reader splits the
-    # whole file into lines before the limits can stop it. Without the limits the joint
+    # Measured: the reader takes 1-2x the time of reading, decoding and splitting the file
+    # into lines (the reference, timed in the same process, best of three each), and its
+    # memory is 5-6x the file size, all of it that text and its list of lines: the reader
+    # splits the whole file before the limits can stop it. Without the limits the joint
     # name check alone is quadratic, minutes for 10^6 joints.
-    assert elapsed < 2.0, out
+    assert reader < 10 * reference, out
     assert grown < 10 * size, f"RSS grew {grown / 2**20:.0f} MiB for a {size / 2**20:.0f} MiB file"
 
 
