@@ -5,7 +5,9 @@ writes ``bench/results/optimizer.json``:
 
 1. batched against sequential: the first ``B`` of 32 random problems (B = 1, 4, 16, 32)
    solved in one batch, against the same problems solved one after another; the ratio of
-   wall times (best of two runs each) is what batching buys.
+   wall times (best of two runs each) is what batching buys. Batched twice: every problem
+   evaluated to the end, and compacted (finished problems leave the batch through
+   ``minimize``'s ``restrict``; the same results bit for bit, checked).
 2. against IPOPT (cyipopt, limited-memory Hessian, the same torch gradients and exact
    constraint Jacobians by ``torch.func.jacfwd`` with the problem's sparsity): wall time
    until an iterate is within 1e-6 (relative) of the best objective either solver found
@@ -42,6 +44,7 @@ from torch import Tensor
 from solver import MinimizeResult, OptimizerOptions, Progress, minimize
 
 RESULTS = Path(__file__).parent / "results"
+Function = Callable[[Tensor], Tensor]
 Array = NDArray[np.float64]
 CONTROL_POINTS, DIMS, FRAMES = 50, 10, 100
 EQ_PER_FRAME, INEQ_PER_FRAME = 2, 8
@@ -103,8 +106,8 @@ class SplineProblems:
     def ineq(self, x: Tensor) -> Tensor:
         return (self.ineq_map(self.frames(x)) - self.ineq_rhs).flatten(1)
 
-    def take(self, rows: slice) -> SplineProblems:
-        """The problems ``rows`` of the batch."""
+    def take(self, rows: slice | Tensor) -> SplineProblems:
+        """The problems ``rows`` of the batch (a slice or an index tensor)."""
         return SplineProblems(
             self.basis,
             self.target[rows],
@@ -154,9 +157,16 @@ def solve(
     problems: SplineProblems,
     options: OptimizerOptions,
     callback: Callable[[Progress], None] | None = None,
+    compact: bool = False,
 ) -> MinimizeResult:
-    """Every problem of the batch from ``x = 0``."""
+    """Every problem of the batch from ``x = 0``; with ``compact``, finished problems
+    leave the batch (``minimize``'s ``restrict``)."""
     B = problems.target.shape[0]
+
+    def restrict(rows: Tensor) -> tuple[Function, Function | None, Function | None]:
+        part = problems.take(rows)
+        return part.objective, part.eq, part.ineq
+
     return minimize(
         problems.objective,
         torch.zeros(B, CONTROL_POINTS * DIMS, dtype=torch.float64),
@@ -166,16 +176,19 @@ def solve(
         upper=BOUND,
         options=options,
         callback=callback,
+        restrict=restrict if compact else None,
     )
 
 
-def timed(problems: SplineProblems, options: OptimizerOptions) -> tuple[MinimizeResult, float]:
+def timed(
+    problems: SplineProblems, options: OptimizerOptions, compact: bool = False
+) -> tuple[MinimizeResult, float]:
     """The solve and its best wall time of ``REPEATS`` (solves are deterministic, so the
     repeats differ only in the machine's load)."""
     best = math.inf
     for _ in range(REPEATS):
         start = time.perf_counter()
-        result = solve(problems, options)
+        result = solve(problems, options, compact=compact)
         best = min(best, time.perf_counter() - start)
     return result, best
 
@@ -188,6 +201,9 @@ class BatchRow:
     sequential_s: float
     batched_s: float
     speedup: float
+    compacted_s: float
+    compacted_speedup: float
+    compacted_same_as_batched: bool
     batched_evaluations: int
     sequential_evaluations: int
     iterations_mean: float
@@ -217,6 +233,7 @@ def batching_table(problems: SplineProblems) -> list[BatchRow]:
     rows = []
     for B in BATCHES:
         batched, wall = timed(problems.take(slice(0, B)), settings)
+        compacted, wall_compacted = timed(problems.take(slice(0, B)), settings, compact=True)
         sequential = sum(seconds[:B])
         x_single = torch.cat([r.x for r in singles[:B]])
         rows.append(
@@ -225,6 +242,10 @@ def batching_table(problems: SplineProblems) -> list[BatchRow]:
                 sequential_s=sequential,
                 batched_s=wall,
                 speedup=sequential / wall,
+                compacted_s=wall_compacted,
+                compacted_speedup=sequential / wall_compacted,
+                compacted_same_as_batched=bool(torch.equal(compacted.x, batched.x))
+                and compacted.status == batched.status,
                 batched_evaluations=batched.evaluations,
                 sequential_evaluations=sum(r.evaluations for r in singles[:B]),
                 iterations_mean=float(batched.iterations.double().mean()),
@@ -404,7 +425,17 @@ def seconds(value: float | None) -> str:
 
 
 def print_tables(batching: list[BatchRow], against: list[IpoptRow]) -> None:
-    header = ("B", "sequential s", "batched s", "speed-up", "evals", "converged", "max |dx|")
+    header = (
+        "B",
+        "sequential s",
+        "batched s",
+        "speed-up",
+        "compacted s",
+        "speed-up",
+        "evals",
+        "converged",
+        "max |dx|",
+    )
     print("".join(f"{h:>13}" for h in header))
     for row in batching:
         cells = (
@@ -412,15 +443,17 @@ def print_tables(batching: list[BatchRow], against: list[IpoptRow]) -> None:
             seconds(row.sequential_s),
             seconds(row.batched_s),
             f"{row.speedup:.1f}x",
+            seconds(row.compacted_s),
+            f"{row.compacted_speedup:.1f}x" + ("" if row.compacted_same_as_batched else " (!)"),
             str(row.batched_evaluations),
             f"{row.converged}/{row.B}",
             f"{row.max_abs_x_difference_vs_sequential:.1e}",
         )
         print("".join(f"{c:>13}" for c in cells))
-    header = ("problem", "lowdim s", "IPOPT s", "ratio", "lowdim its", "IPOPT its", "best f")
-    print("\n" + "".join(f"{h:>13}" for h in header))
+    columns = ("problem", "lowdim s", "IPOPT s", "ratio", "lowdim its", "IPOPT its", "best f")
+    print("\n" + "".join(f"{h:>13}" for h in columns))
     for r in against:
-        cells = (
+        values = (
             str(r.problem),
             seconds(r.lowdim_s),
             seconds(r.ipopt_s),
@@ -429,7 +462,7 @@ def print_tables(batching: list[BatchRow], against: list[IpoptRow]) -> None:
             str(r.ipopt_iterations),
             f"{r.best_objective:.6f}",
         )
-        print("".join(f"{c:>13}" for c in cells))
+        print("".join(f"{c:>13}" for c in values))
     largest = batching[-1]
     ipopt_times = [r.ipopt_s for r in against if r.ipopt_s is not None]
     print(

@@ -28,8 +28,9 @@ from __future__ import annotations
 import math
 import time
 from collections.abc import Callable
-from dataclasses import dataclass, field, replace
+from dataclasses import dataclass, field, fields, is_dataclass, replace
 from enum import StrEnum
+from typing import TypeVar
 
 import torch
 from torch import Tensor
@@ -51,6 +52,9 @@ from solver.lbfgs import (
 )
 
 BatchFunction = Callable[[Tensor], Tensor]
+_T = TypeVar("_T")
+# (fun, eq, ineq) for some of the batch's problems: see minimize's ``restrict``.
+Restriction = Callable[[Tensor], tuple[BatchFunction, BatchFunction | None, BatchFunction | None]]
 
 
 class Status(StrEnum):
@@ -138,6 +142,10 @@ class OptimizerOptions:
     ``dtype``: float64 or float32. ``record_history``: keep one :class:`OuterIterate` per
     subproblem. ``should_stop``: called before every batched evaluation; returns True (all
     problems) or a ``(B,)`` bool tensor; the problems it stops end ``cancelled``.
+
+    ``compaction``: with ``minimize``'s ``restrict``, once the running problems are at
+    most this fraction of the problems evaluated, the solve goes on with the running ones
+    alone (1: as soon as one finishes).
     """
 
     tolerance_stationarity: float = 1e-8
@@ -164,6 +172,7 @@ class OptimizerOptions:
     dtype: torch.dtype = torch.float64
     record_history: bool = False
     should_stop: Callable[[], bool | Tensor] | None = field(default=None, compare=False)
+    compaction: float = 0.75
 
     def __post_init__(self) -> None:
         positive = {
@@ -203,6 +212,8 @@ class OptimizerOptions:
         ):
             if not 0 < value < 1:
                 raise ValueError(f"options.{name} must be in (0, 1), got {value}")
+        if not 0 < self.compaction <= 1:
+            raise ValueError(f"options.compaction must be in (0, 1], got {self.compaction}")
         if not 0 < self.wolfe_c1 < self.wolfe_c2 < 1:
             raise ValueError(
                 f"options need 0 < wolfe_c1 < wolfe_c2 < 1, got {self.wolfe_c1}, {self.wolfe_c2}"
@@ -875,10 +886,11 @@ def _next_actions(
     return _begin_iterations(problem, state, going_on & ~exhausted)
 
 
-def _stop_requested(options: OptimizerOptions, batch: int) -> Tensor:
-    """``(B,)`` bool from ``options.should_stop`` (all False without one)."""
+def _stop_requested(options: OptimizerOptions, batch: int, rows: Tensor) -> Tensor:
+    """``(k,)`` bool from ``options.should_stop`` for the problems ``rows: (k,)`` of the
+    ``batch`` (all False without one)."""
     if options.should_stop is None:
-        return torch.zeros(batch, dtype=torch.bool)
+        return torch.zeros(rows.shape[0], dtype=torch.bool)
     answer = options.should_stop()
     if isinstance(answer, Tensor):
         if answer.shape not in ((), (batch,)):
@@ -886,15 +898,18 @@ def _stop_requested(options: OptimizerOptions, batch: int) -> Tensor:
                 f"options.should_stop must return a bool or a ({batch},) tensor, got shape "
                 f"{tuple(answer.shape)}"
             )
-        return answer.to(torch.bool).expand(batch).clone()
-    return torch.full((batch,), bool(answer))
+        return answer.to(torch.bool).expand(batch)[rows].clone()
+    return torch.full((rows.shape[0],), bool(answer))
 
 
-def _apply_limits(state: _State, options: OptimizerOptions, started: float) -> _State:
-    """End running problems that are cancelled or out of time."""
+def _apply_limits(
+    state: _State, options: OptimizerOptions, started: float, batch: int, rows: Tensor
+) -> _State:
+    """End running problems that are cancelled or out of time (the state holds the
+    problems ``rows: (k,)`` of the ``batch``)."""
     running = state.running
     status = state.status
-    cancelled = running & _stop_requested(options, status.shape[0])
+    cancelled = running & _stop_requested(options, batch, rows)
     status = torch.where(cancelled, _CODES[Status.CANCELLED], status)
     if options.time_limit is not None and time.perf_counter() - started >= options.time_limit:
         status = torch.where(status == _RUNNING, _CODES[Status.TIME_LIMIT], status)
@@ -907,9 +922,11 @@ def _report(
     state: _State,
     iterated: Tensor,
     z_before: Tensor,
+    numbers: list[int],
 ) -> None:
     """One :class:`Progress` per problem whose inner iteration just ended, in problem
-    order; ``z_before: (B, n)`` is where the iteration started."""
+    order; ``z_before: (B, n)`` is where the iteration started; ``numbers``: each row's
+    problem number in the caller's batch."""
     rows = iterated.nonzero().flatten().tolist()
     if not rows:
         return
@@ -926,7 +943,9 @@ def _report(
     values = [column[rows].tolist() for column in columns]
     for k, i in enumerate(rows):
         outer, inner, total, objective, violation, size = (column[k] for column in values)
-        callback(Progress(i, int(outer), int(inner), int(total), objective, violation, size))
+        callback(
+            Progress(numbers[i], int(outer), int(inner), int(total), objective, violation, size)
+        )
 
 
 def _record(
@@ -1046,6 +1065,71 @@ def _constraint_count(function: BatchFunction | None, x: Tensor, name: str) -> i
     return int(value.shape[1])
 
 
+def _rows_of(value: _T, rows: Tensor) -> _T:
+    """``value`` for the problems ``rows: (k,)`` alone: every tensor of it (dataclasses and
+    tuples recursively) indexed along its batch dimension, the first but for the curvature
+    memory's ``(m, B, ...)``; other fields (counts, flags, functions) are kept."""
+    if isinstance(value, Tensor):
+        return value[rows]  # type: ignore[return-value]
+    if isinstance(value, CurvatureMemory):
+        return CurvatureMemory(  # type: ignore[return-value]
+            value.s[:, rows], value.y[:, rows], value.rho[:, rows]
+        )
+    if isinstance(value, tuple):
+        return tuple(_rows_of(v, rows) for v in value)  # type: ignore[return-value]
+    if is_dataclass(value) and not isinstance(value, type):
+        changed = {f.name: _rows_of(getattr(value, f.name), rows) for f in fields(value)}
+        return replace(value, **changed)
+    return value
+
+
+def _put_rows(whole: _T, part: _T, rows: Tensor) -> _T:
+    """``whole`` with the problems ``rows: (k,)`` replaced by ``part``'s (the inverse of
+    :func:`_rows_of`); other fields are ``part``'s."""
+    if isinstance(whole, Tensor):
+        assert isinstance(part, Tensor)
+        return whole.index_put((rows,), part)  # type: ignore[return-value]
+    if isinstance(whole, CurvatureMemory):
+        assert isinstance(part, CurvatureMemory)
+        return CurvatureMemory(  # type: ignore[return-value]
+            _put_memory(whole.s, part.s, rows),
+            _put_memory(whole.y, part.y, rows),
+            _put_memory(whole.rho, part.rho, rows),
+        )
+    if isinstance(whole, tuple):
+        assert isinstance(part, tuple)
+        return tuple(  # type: ignore[return-value]
+            _put_rows(w, q, rows) for w, q in zip(whole, part, strict=True)
+        )
+    if is_dataclass(whole) and not isinstance(whole, type):
+        merged = {
+            f.name: _put_rows(getattr(whole, f.name), getattr(part, f.name), rows)
+            for f in fields(whole)
+        }
+        return replace(whole, **merged)
+    return part
+
+
+def _put_memory(whole: Tensor, part: Tensor, rows: Tensor) -> Tensor:
+    out = whole.clone()
+    out[:, rows] = part
+    return out
+
+
+def _compacted(
+    problem: _Problem, state: _State, rows: Tensor, restrict: Restriction
+) -> tuple[_Problem, _State, Tensor]:
+    """The problem and state of the running problems alone, and their numbers in the
+    caller's batch (``rows``: the numbers of ``state``'s problems)."""
+    keep = state.running.nonzero().squeeze(1)
+    numbers = rows[keep]
+    fun, eq, ineq = restrict(numbers)
+    if (eq is None) != (problem.eq is None) or (ineq is None) != (problem.ineq is None):
+        raise ValueError("restrict must return eq and ineq where minimize was given them")
+    part = replace(_rows_of(problem, keep), fun=fun, eq=eq, ineq=ineq)
+    return part, _rows_of(state, keep), numbers
+
+
 def minimize(
     fun: BatchFunction,
     x0: Tensor,
@@ -1057,14 +1141,19 @@ def minimize(
     options: OptimizerOptions | None = None,
     callback: Callable[[Progress], None] | None = None,
     warm_start: WarmStart | None = None,
+    restrict: Restriction | None = None,
 ) -> MinimizeResult:
     """Minimize ``fun`` subject to ``eq(x) = 0``, ``ineq(x) <= 0`` and the bounds, for ``B``
     independent problems at once.
 
     fun: ``(B, n) -> (B,)``; eq: ``(B, n) -> (B, m_E)``; ineq: ``(B, n) -> (B, m_I)``; all
     differentiable by torch autograd and row-independent (row ``b`` of the output depends
-    on row ``b`` of the input only). They are always called on the whole batch, since a row
-    may carry its own data; rows of finished problems are held fixed. x0: ``(B, n)``
+    on row ``b`` of the input only). They are called on the whole batch, since a row may
+    carry its own data, unless ``restrict`` is given: ``restrict(rows)`` with ``rows:
+    (k,)`` the numbers of some problems (increasing) returns ``(fun, eq, ineq)`` for those
+    alone (row ``i`` of their input is problem ``rows[i]``; None where ``minimize`` got
+    None), and once few enough problems run (``options.compaction``) the solve goes on
+    without the finished ones, which then cost nothing. x0: ``(B, n)``
     finite, projected onto the bounds; lower, upper: a float, ``(n,)`` or ``(B, n)``, with
     ``-inf``/``+inf`` for none. Every point passed to the functions satisfies the bounds.
     callback gets a :class:`Progress` per problem after each of its inner iterations.
@@ -1106,13 +1195,26 @@ def minimize(
         [[] for _ in range(B)] if options.record_history else None
     )
     state = _next_actions(problem, state, state.running, options, history)
+    whole_problem, whole, rows = problem, state, torch.arange(B)
+    numbers, histories = rows.tolist(), history
     while True:
-        state = _apply_limits(state, options, started)
-        if not bool(state.running.any()):
+        state = _apply_limits(state, options, started, B, rows)
+        running = int(state.running.sum())
+        if running == 0:
             break
+        evaluated = rows.shape[0]
+        if (
+            restrict is not None
+            and running < evaluated
+            and running <= options.compaction * evaluated
+        ):
+            whole = _put_rows(whole, state, rows)
+            problem, state, rows = _compacted(problem, state, rows, restrict)
+            numbers = rows.tolist()
+            histories = None if history is None else [history[i] for i in numbers]
         before = state.z
         state, done, refreshed = _evaluation_pass(problem, state, options)
         if callback is not None:
-            _report(callback, problem, state, done, before)
-        state = _next_actions(problem, state, done | refreshed, options, history)
-    return _result(problem, state, started, history)
+            _report(callback, problem, state, done, before, numbers)
+        state = _next_actions(problem, state, done | refreshed, options, histories)
+    return _result(whole_problem, _put_rows(whole, state, rows), started, history)

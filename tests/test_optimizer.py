@@ -115,32 +115,47 @@ def reference_solutions(problem: HSProblem) -> dict[str, float]:
 REGULAR = [name for name in PROBLEMS if name != "hs13"]
 
 
+Solutions = dict[str, tuple[MinimizeResult, list[MinimizeResult], MinimizeResult]]
+
+
 @pytest.fixture(scope="module")
-def solutions() -> dict[str, tuple[MinimizeResult, list[MinimizeResult]]]:
-    """Each problem from three starts, batched and one start at a time."""
+def solutions() -> Solutions:
+    """Each problem from three starts: batched, one start at a time, and batched with
+    finished problems dropped from the batch (``restrict``; these problems carry no
+    per-row data, so the restricted functions are the same ones)."""
     out = {}
     for name, problem in PROBLEMS.items():
         x0 = starts(problem)
-        out[name] = (solve(problem, x0), [solve(problem, x0[i : i + 1]) for i in range(3)])
+        compacted = solve(
+            problem,
+            x0,
+            restrict=lambda rows, p=problem: (p.fun, p.eq, p.ineq),
+            options=OptimizerOptions(compaction=1.0),
+        )
+        out[name] = (
+            solve(problem, x0),
+            [solve(problem, x0[i : i + 1]) for i in range(3)],
+            compacted,
+        )
     return out
 
 
 @pytest.mark.parametrize("name", list(PROBLEMS))
-def test_batched_equals_one_by_one(
-    name: str, solutions: dict[str, tuple[MinimizeResult, list[MinimizeResult]]]
-) -> None:
-    batched, singles = solutions[name]
+def test_batched_equals_one_by_one(name: str, solutions: Solutions) -> None:
+    batched, singles, compacted = solutions[name]
     assert batched.status == tuple(s.status[0] for s in singles)
     torch.testing.assert_close(batched.x, torch.cat([s.x for s in singles]), atol=1e-10, rtol=0)
     assert batched.iterations.tolist() == [int(s.iterations[0]) for s in singles]
+    for field in ("x", "fun", "max_violation", "iterations", "outer_iterations", "penalty"):
+        assert torch.equal(getattr(compacted, field), getattr(batched, field)), field
+    assert compacted.status == batched.status
+    assert compacted.evaluations == batched.evaluations
 
 
 @pytest.mark.parametrize("name", REGULAR)
-def test_hock_schittkowski_optimum(
-    name: str, solutions: dict[str, tuple[MinimizeResult, list[MinimizeResult]]]
-) -> None:
+def test_hock_schittkowski_optimum(name: str, solutions: Solutions) -> None:
     problem = PROBLEMS[name]
-    result, _ = solutions[name]
+    result, _, _ = solutions[name]
     assert all(s is Status.CONVERGED for s in result.status)
     assert (result.max_violation <= 1e-8).all()
     np.testing.assert_allclose(result.fun.numpy(), problem.f_star, atol=1e-6, rtol=0)
@@ -156,13 +171,13 @@ def test_hock_schittkowski_optimum(
 
 
 def test_hs13_degenerate_optimum(
-    solutions: dict[str, tuple[MinimizeResult, list[MinimizeResult]]],
+    solutions: Solutions,
 ) -> None:
     """HS 13's optimum (1, 0) sits on a cusp where no multiplier exists. A point violating
     the constraint by v can have f = (1 - v^(1/3))^2, so the objective is only as exact as
     the cube root of the violation: at v = 1e-8, 4e-3 below 1. Every solver reaches a
     relaxed optimum; ours must be the one its violation allows and no worse than IPOPT's."""
-    result, _ = solutions["hs13"]
+    result, _, _ = solutions["hs13"]
     assert all(s is Status.CONVERGED for s in result.status)
     v = float(result.max_violation[0])
     assert 0 <= v <= 1e-8
@@ -337,6 +352,94 @@ def test_finished_problems_stop_changing() -> None:
     assert last_record[easy] < last_record[other]
     assert all(torch.equal(x[easy], result.x[easy]) for x in seen[last_record[easy] :])
     assert any(not torch.equal(x[other], result.x[other]) for x in seen[last_record[easy] :])
+
+
+@pytest.mark.parametrize("compaction", [1.0, 0.75, 0.5])
+def test_finished_problems_leave_the_batch_and_change_nothing(compaction: float) -> None:
+    """With ``restrict``, problems that finished are no longer evaluated once few enough
+    run, and every result, progress record and history entry is bit for bit the one of
+    the whole batch evaluated to the end."""
+    scales = torch.tensor([1.0, 1e3, 1e-3, 30.0, 3.0, 300.0], dtype=torch.float64)
+    x0 = torch.tensor([[0.5, -0.5]] * 6, dtype=torch.float64)
+    sizes: list[int] = []
+
+    def restrict(rows: Tensor) -> tuple[Callable[[Tensor], Tensor], Callable[..., Tensor], None]:
+        assert bool((rows[1:] > rows[:-1]).all())
+        fun, eq = scaled_ellipse(scales[rows])
+
+        def counted(x: Tensor) -> Tensor:
+            sizes.append(x.shape[0])
+            return fun(x)
+
+        return counted, eq, None
+
+    def solve_ellipses(**kwargs: object) -> tuple[MinimizeResult, list[Progress]]:
+        fun, eq = scaled_ellipse(scales)
+        records: list[Progress] = []
+        options = OptimizerOptions(record_history=True, compaction=compaction)
+        result = minimize(
+            fun,
+            x0,
+            eq=eq,
+            options=options,
+            callback=records.append,
+            **kwargs,  # type: ignore[arg-type]
+        )
+        return result, records
+
+    whole, whole_records = solve_ellipses()
+    part, part_records = solve_ellipses(restrict=restrict)
+    for name in ("x", "fun", "iterations", "outer_iterations", "multipliers_eq", "penalty"):
+        assert torch.equal(getattr(part, name), getattr(whole, name)), name
+    assert part.status == whole.status and part.history == whole.history
+    assert part_records == whole_records
+    assert part.evaluations == whole.evaluations
+    assert len(set(whole.iterations.tolist())) > 1
+    # The evaluations after the first compaction held fewer and fewer rows.
+    assert sizes and max(sizes) <= int(compaction * 6)
+    assert sizes == sorted(sizes, reverse=True) and min(sizes) < max(sizes)
+    assert sum(sizes) + 6 * (whole.evaluations - len(sizes)) < 6 * whole.evaluations
+
+
+def test_restrict_must_keep_the_constraints() -> None:
+    fun, eq = scaled_ellipse(torch.tensor([1.0, 1e3], dtype=torch.float64))
+    x0 = torch.tensor([[0.5, -0.5]] * 2, dtype=torch.float64)
+    with pytest.raises(ValueError, match="restrict must return eq and ineq"):
+        minimize(fun, x0, eq=eq, restrict=lambda rows: (fun, None, None))
+
+
+def test_cancellation_reaches_the_right_problem_after_compaction() -> None:
+    """``should_stop`` answers for the whole batch; after the batch shrank, its answer for
+    problem 3 still stops problem 3."""
+    scales = torch.tensor([1.0, 1e3, 1e-3, 30.0], dtype=torch.float64)
+    fun, eq = scaled_ellipse(scales)
+    x0 = torch.tensor([[0.5, -0.5]] * 4, dtype=torch.float64)
+    whole = minimize(fun, x0, eq=eq)
+    slowest = int(whole.iterations.argmax())
+    others = [b for b in range(4) if b != slowest]
+    fastest = max(int(whole.iterations[b]) for b in others)
+    calls = [0]
+
+    def stop_the_slowest_late() -> Tensor:
+        calls[0] += 1
+        return (
+            torch.arange(4) == slowest
+            if calls[0] > fastest + 5
+            else torch.zeros(4, dtype=torch.bool)
+        )
+
+    def restrict(
+        rows: Tensor,
+    ) -> tuple[Callable[[Tensor], Tensor], Callable[[Tensor], Tensor], None]:
+        f, e = scaled_ellipse(scales[rows])
+        return f, e, None
+
+    options = OptimizerOptions(should_stop=stop_the_slowest_late, compaction=1.0)
+    result = minimize(fun, x0, eq=eq, options=options, restrict=restrict)
+    assert result.status[slowest] is Status.CANCELLED
+    assert all(result.status[b] is Status.CONVERGED for b in others)
+    for b in others:
+        assert torch.equal(result.x[b], whole.x[b])
 
 
 def test_infeasible_problems_end_infeasible() -> None:
