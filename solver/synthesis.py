@@ -30,7 +30,14 @@ from solver.objective import (
     objective_terms,
     stance_ground,
 )
-from solver.optimizer import OptimizerOptions, Progress, WarmStart, minimize
+from solver.optimizer import (
+    BatchFunction,
+    OptimizerOptions,
+    Progress,
+    Restriction,
+    WarmStart,
+    minimize,
+)
 from solver.problem import (
     Problem,
     Trajectory,
@@ -298,6 +305,7 @@ def solve_batch(
             options=options,
             callback=on_progress,
             warm_start=warm,
+            restrict=_restriction(problems, stage),
         )
         warm = result.warm_start()
         wall = time.perf_counter() - started
@@ -323,6 +331,17 @@ def solve_batch(
     return [
         job_result(problem, x[job], tuple(reports[job])) for job, problem in enumerate(problems)
     ]
+
+
+def _restriction(problems: list[Problem], stage: int) -> Restriction:
+    """The stage's functions for some of the jobs, so that jobs that finished leave the
+    batch (:func:`solver.optimizer.minimize`'s ``restrict``)."""
+
+    def restrict(rows: Tensor) -> tuple[BatchFunction, BatchFunction, BatchFunction]:
+        evaluator = StageEvaluator(stack_problems([problems[i] for i in rows.tolist()]), stage)
+        return evaluator.fun, evaluator.eq, evaluator.ineq
+
+    return restrict
 
 
 def _progress_callback(
