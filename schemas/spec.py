@@ -165,6 +165,13 @@ class SolverOptions(_Model):
         description="projected gradient of the scaled Lagrangian accepted as stationary",
     )
     two_stages: bool = Field(default=True, description="first without torque and force constraints")
+    stage1_ground_forces: bool = Field(
+        default=False,
+        description="the ground-force constraints (pushing, friction cone, centre of "
+        "pressure) already in the first stage, the torque limits and flight momentum "
+        "left for the second (default: the paper's split, every aggregate-force "
+        "constraint in the second)",
+    )
     fixed_mean: bool = Field(
         default=False, description="keep Qm at the basis mean instead of solving it"
     )

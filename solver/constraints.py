@@ -6,10 +6,11 @@ heel lifts the poses'), contacts (met
 exactly by IK; what IK cannot reach is an inequality), the peak height of the centre of
 mass in flight, the centre of mass's velocity continuous at lift-off and touchdown (its
 position is, by construction). Physics: in flight the root's residual torque about the
-centre of mass vanishes (angular momentum is conserved); in stance (second stage only) the
+centre of mass vanishes (angular momentum is conserved; second stage only); in stance the
 ground force of each foot after the Ko-Badler split pushes, stays in the friction cone, and
-has its centre of pressure inside the foot; and (second stage) every limited joint's
-torque magnitude stays within :mod:`solver.limits`. The body stays above the ground:
+has its centre of pressure inside the foot (from the first stage, or the second with the
+paper's split); and (second stage) every limited joint's torque magnitude stays within
+:mod:`solver.limits`. The body stays above the ground:
 every joint above the ankles keeps its centre :data:`CLEARANCE` above it (without this,
 a long stance sank the pelvis 26 cm through the floor, the legs folded above the feet).
 Forces are scaled by body weight, torques by body weight x 1 m (the limits by
@@ -240,8 +241,11 @@ def constraints(
 ) -> Constraints:
     """All constraints of a stage: 1 without, 2 with the torque limits and the
     aggregate-force constraints (flight momentum, ground forces), as the paper's Section
-    4.3 found best (``ground``:
-    :func:`solver.objective.stance_ground` of the motions, when already computed)."""
+    4.3 found best; with the spec's ``solver.stage1_ground_forces`` the ground-force
+    constraints are already in stage 1 and stage 2 adds the torque limits and the
+    flight's momentum (``ground``: :func:`solver.objective.stance_ground` of the
+    motions, when already computed). Stage 1's constraints come first in stage 2's, in
+    the same order, so that stage 2 starts from stage 1's multipliers."""
     eq_parts = [
         pose_constraints(problem, x, motion),
         key_pose_constraints(problem, x),
@@ -253,10 +257,13 @@ def constraints(
         knee_constraints(motion),
         clearance_constraints(problem, dynamics),
     ]
-    if stage == 2:
-        eq_parts.append(flight_constraints(problem, dynamics))
+    early_ground = problem.spec.solver.stage1_ground_forces
+    if stage == 2 or early_ground:
         ground = stance_ground(problem, dynamics, motion.pitch) if ground is None else ground
         ineq_parts.append(ground_constraints(problem, dynamics, ground))
+    if stage == 2:
+        assert ground is not None
+        eq_parts.append(flight_constraints(problem, dynamics))
         ineq_parts.append(torque_constraints(problem, dynamics, ground))
     return Constraints(
         eq=torch.cat([v for v, _ in eq_parts], -1),

@@ -210,6 +210,30 @@ def test_ground_clearance_is_each_joint_centres_height_above_the_ground(
     assert stage2.ineq_families[: len(cons.ineq_families)] == cons.ineq_families
 
 
+@pytest.mark.parametrize("early_ground", [True, False], ids=["ground-first", "paper-split"])
+def test_stage_two_adds_to_stage_one_what_the_split_leaves_for_it(
+    db: MotionDatabase, spec: JobSpec, early_ground: bool
+) -> None:
+    """Stage 1 holds the ground-force constraints only with ``stage1_ground_forces``,
+    never the torque limits or the flight's momentum; its rows are the first of stage
+    2's, in the same order, whichever the split (stage 2 starts from its multipliers)."""
+    solver = spec.solver.model_copy(update={"stage1_ground_forces": early_ground})
+    problem = build_problem(db, spec.model_copy(update={"solver": solver}))
+    x = problem.initial.clone()
+    first = StageEvaluator(problem, stage=1).evaluate(x)[3]
+    second = StageEvaluator(problem, stage=2).evaluate(x)[3]
+    ground = {"ground_push", "friction_cone", "cop_in_foot"}
+    assert (ground <= set(first.ineq_families)) == early_ground
+    assert not ground & set(first.ineq_families) or early_ground
+    assert {"torque_limit", "flight_torque"}.isdisjoint(first.eq_families + first.ineq_families)
+    assert ground | {"torque_limit"} <= set(second.ineq_families)
+    assert "flight_torque" in second.eq_families
+    assert second.eq_families[: len(first.eq_families)] == first.eq_families
+    assert second.ineq_families[: len(first.ineq_families)] == first.ineq_families
+    torch.testing.assert_close(second.eq[:, : first.eq.shape[1]], first.eq)
+    torch.testing.assert_close(second.ineq[:, : first.ineq.shape[1]], first.ineq)
+
+
 def test_evaluator_computes_each_point_once(db: MotionDatabase, spec: JobSpec) -> None:
     problem = build_problem(db, spec)
     evaluator = StageEvaluator(problem, stage=2)
