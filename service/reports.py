@@ -30,7 +30,8 @@ def validity_summary(check: CheckReport) -> dict[str, Any]:
 def synthesis_report(
     result: SynthesisResult, db: MotionDatabase, check: CheckReport | None = None
 ) -> dict[str, Any]:
-    """Stages, objective terms, body model, validity and time series of one solve."""
+    """Stages, objective terms, the basis (its clips, chosen by the spec or by ``auto``,
+    and d), body model, validity and time series of one solve."""
     spec = result.spec
     record = db.get(spec.character.clip)
     body = build_body(result.motion.skeleton, record.convention, spec.character.mass_kg)
@@ -49,6 +50,7 @@ def synthesis_report(
                 if m > 0
             },
         },
+        "basis": {"clips": list(result.basis_clips), "dims": result.basis_dims},
         "stages": [asdict(s) for s in result.stages],
         "conflicts": [asdict(c) for c in result.conflicts],
         "objective_terms": result.terms,

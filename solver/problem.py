@@ -83,6 +83,7 @@ from solver.limits import TorqueLimits, torque_limits
 from solver.motion import Motion
 from solver.pca import Basis, build_basis
 from solver.rotation import axis_rotation, euler_alternative, matrix_to_euler, rotation_rates
+from solver.selection import select_basis_clips
 from solver.skeleton import Skeleton
 from solver.spline import UniformBSpline
 
@@ -369,13 +370,13 @@ def contact_layout(spec: JobSpec, times: np.ndarray) -> tuple[np.ndarray, np.nda
 
 
 def choose_basis(db: MotionDatabase, spec: JobSpec) -> Basis:
-    """The spec's basis: its clips, or the automatic selection of Section 6."""
+    """The spec's basis: its clips, or the automatic selection of Section 6
+    (:func:`solver.selection.select_basis_clips`)."""
     choice = spec.basis
     if choice.clips == "auto":
-        raise ValueError(
-            "basis 'auto' is not solved yet: give clip ids (lowdim basis suggest lists them)"
-        )
-    clips = [c for c in choice.clips if c not in choice.exclude]
+        clips = select_basis_clips(db, spec)
+    else:
+        clips = [c for c in choice.clips if c not in choice.exclude]
     return build_basis(db, clips, energy=choice.energy, dims=choice.dims)
 
 

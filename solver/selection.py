@@ -36,6 +36,7 @@ from typing import Literal
 import numpy as np
 import torch
 
+from schemas.spec import ContactTarget, JobSpec
 from solver.contacts import SIDES, ContactPhase
 from solver.database import ClipNotFoundError, MotionDatabase
 from solver.motion import Motion
@@ -160,6 +161,67 @@ def clip_direction(motion: Motion) -> tuple[tuple[float, float], float]:
     c, s = math.cos(yaw[0]), math.sin(yaw[0])
     x, z = c * dx - s * dz, s * dx + c * dz
     return (float(x), float(z)), float(yaw[-1] - yaw[0])
+
+
+def job_query(spec: JobSpec, convention: str | None = None) -> SelectionQuery:
+    """A job spec as a query: its phases' feet (hands do not count) and durations (the
+    middle of the allowed range where a duration is left open), and its direction from
+    the contact targets: the displacement from the centre of the first stance's targets
+    to the last one's, in the frame of the first stance's facing, and the turn (the
+    spec's ``controls.turn_deg`` where given, else the change of the targets' facing)."""
+    phases = []
+    for phase in spec.phases:
+        feet = frozenset(
+            c.limb.removesuffix("_foot") for c in phase.contacts if c.limb.endswith("_foot")
+        )
+        duration = phase.duration
+        if duration is None:
+            duration = 0.5 * (phase.min_duration + phase.max_duration)
+        phases.append(QueryPhase(feet, duration))
+    stances = [_placement(phase.contacts) for phase in spec.phases]
+    placed = [stance for stance in stances if stance is not None]
+    displacement, turn = (0.0, 0.0), 0.0
+    if placed:
+        (start, heading), (end, last_heading) = placed[0], placed[-1]
+        dx, dz = end - start
+        c, s = math.cos(heading), math.sin(heading)
+        displacement = (float(c * dx - s * dz), float(s * dx + c * dz))
+        turn = last_heading - heading
+    if spec.controls.turn_deg is not None:
+        turn = math.radians(spec.controls.turn_deg)
+    return SelectionQuery(tuple(phases), displacement, turn, convention)
+
+
+def _placement(contacts: Sequence[ContactTarget]) -> tuple[np.ndarray, float] | None:
+    """Centre ``(x, z)`` of a phase's placed contacts and their mean facing in radians (as
+    written, not wrapped: a spec may count a full turn as 360 degrees); None without a
+    contact with both a position and a facing."""
+    positions, headings = [], []
+    for contact in contacts:
+        if contact.position is not None and contact.facing_deg is not None:
+            positions.append(contact.position)
+            headings.append(math.radians(contact.facing_deg))
+    if not positions:
+        return None
+    heading = sum(headings) / len(headings)
+    return np.mean(np.array(positions, dtype=np.float64), axis=0), heading
+
+
+def select_basis_clips(db: MotionDatabase, spec: JobSpec) -> list[str]:
+    """The spec's ``basis.auto_k`` clips nearest the job (:func:`job_query`, ranked by
+    :func:`rank_clips`) among the clips of its character's convention, without
+    ``basis.exclude``; ValueError when none remains."""
+    convention = db.get(spec.character.clip).convention
+    same = [r.id for r in db.index() if r.convention == convention]
+    ranked = rank_clips(
+        job_query(spec, convention),
+        describe_clips(db, same),
+        spec.basis.auto_k,
+        exclude=spec.basis.exclude,
+    )
+    if not ranked:
+        raise ValueError(f"basis 'auto' found no clip of convention {convention!r} to use")
+    return [s.clip_id for s in ranked]
 
 
 def describe_clips(db: MotionDatabase, clip_ids: Iterable[str]) -> list[ClipDescription]:

@@ -81,6 +81,8 @@ class SynthesisResult:
     unknowns: Tensor
     series: MotionSeries
     conflicts: tuple[Conflict, ...] = ()
+    basis_clips: tuple[str, ...] = ()
+    basis_dims: int = 0
 
     @property
     def converged(self) -> bool:
@@ -389,6 +391,8 @@ def job_result(problem: Problem, x: Tensor, stages: tuple[StageReport, ...]) -> 
         },
         unknowns=x,
         series=motion_series(problem, x),
+        basis_clips=tuple(problem.basis.clips),
+        basis_dims=problem.basis.d,
     )
 
 

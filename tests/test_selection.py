@@ -13,11 +13,13 @@ from pydantic import ValidationError
 from typer.testing import CliRunner
 
 from schemas.selection import SelectionQuerySpec
+from schemas.spec import BasisChoice
 from service.cli import app
 from service.cli_basis import query_from_spec
 from service.config import get_settings
 from solver.database import MotionDatabase
 from solver.preprocess import face_positive_z
+from solver.problem import choose_basis
 from solver.selection import (
     ClipDescription,
     QueryPhase,
@@ -27,8 +29,12 @@ from solver.selection import (
     describe_database,
     direction_distance,
     evaluate_selection,
+    job_query,
+    phases_from_contacts,
     rank_clips,
+    select_basis_clips,
 )
+from tests.specs import sketch_13_11
 
 BOTH = frozenset({"left", "right"})
 LEFT, RIGHT, NONE = frozenset({"left"}), frozenset({"right"}), frozenset[str]()
@@ -209,3 +215,46 @@ def test_cli_suggest(tmp_path: Path) -> None:
     assert result.exit_code == 1 and "phases.0.duration" in result.output
     result = runner.invoke(app, ["basis", "suggest", str(tmp_path / "missing.json")])
     assert result.exit_code == 1 and "missing.json" in result.output
+
+
+def test_a_job_spec_reads_as_the_query_of_the_clip_it_was_sketched_from(
+    db: MotionDatabase,
+) -> None:
+    """``job_query`` of 13_11's sketch against ``clip_direction`` and the detected
+    contacts of the clip itself (an independent path: the root's path over the frames,
+    not the contact targets): the same kinds of phase in the same order, the same forward
+    displacement within 15 cm, no turn."""
+    spec = sketch_13_11(db)
+    query = job_query(spec, "cgspeed-daz")
+    (x, z), turn = clip_direction(db.load("13_11"))
+    assert query.convention == "cgspeed-daz"
+    assert [p.kind for p in query.phases] == [
+        p.kind for p in phases_from_contacts(db.get("13_11").contacts)
+    ]
+    assert sum(p.duration for p in query.phases) == pytest.approx(
+        sum(p.duration or 0.0 for p in spec.phases)
+    )
+    assert query.displacement[1] == pytest.approx(z, abs=0.15)
+    assert query.displacement[0] == pytest.approx(x, abs=0.15)
+    assert abs(query.turn - turn) < math.radians(10)
+    turned = spec.model_copy(update={"controls": spec.controls.model_copy(update={"turn_deg": 90})})
+    assert job_query(turned).turn == pytest.approx(math.pi / 2)
+
+
+def test_basis_auto_picks_jumps_of_the_characters_convention_without_the_excluded(
+    db: MotionDatabase,
+) -> None:
+    spec = sketch_13_11(db)
+    auto = spec.model_copy(
+        update={"basis": BasisChoice(clips="auto", exclude=["13_11"], auto_k=4, dims=5)}
+    )
+    clips = select_basis_clips(db, auto)
+    assert len(clips) == 4 and "13_11" not in clips
+    assert {db.get(c).convention for c in clips} == {"cgspeed-daz"}
+    assert sum(db.get(c).behavior.startswith("jump") for c in clips) >= 3
+    basis = choose_basis(db, auto)
+    assert list(basis.clips) == clips and basis.d == 5
+    everything = [r.id for r in db.index() if r.convention == "cgspeed-daz"]
+    nothing_left = auto.model_copy(update={"basis": BasisChoice(clips="auto", exclude=everything)})
+    with pytest.raises(ValueError, match="found no clip"):
+        select_basis_clips(db, nothing_left)

@@ -26,7 +26,7 @@ from solver.problem import (
 )
 from solver.rotation import heading_angle
 from solver.synthesis import StageEvaluator, synthesize
-from tests.specs import sketch_13_11
+from tests.specs import BASIS, sketch_13_11
 
 
 @pytest.fixture(scope="module")
@@ -298,6 +298,8 @@ def test_synth_command_writes_the_best_motion_and_its_report(
     assert all(len(v) == samples for v in series["joint_torques_nm"].values())
     assert summary["validity"]["metrics"] and isinstance(summary["validity"]["passed"], bool)
     assert summary["body"]["model"] == "de Leva 1996"
+    assert summary["basis"] == {"clips": BASIS, "dims": spec.basis.dims or summary["basis"]["dims"]}
+    assert summary["basis"]["dims"] >= 1
     assert sum(summary["body"]["segments"].values()) == pytest.approx(quick.character.mass_kg)
 
 
