@@ -107,6 +107,12 @@ class BasisChoice(_Model):
     dims: int | None = Field(default=None, ge=1, le=100, description="fixed d instead of energy")
     exclude: list[str] = Field(default_factory=list, description="clips never to use")
     auto_k: int = Field(default=5, ge=1, le=20)
+    heading: Literal["in_basis", "separate"] = Field(
+        default="in_basis",
+        description="the root's heading (yaw about +Y) as part of the PCA space, or taken "
+        "out of it and solved as its own spline (Section 4.1: for turns larger than the "
+        "basis clips')",
+    )
 
     @model_validator(mode="after")
     def _check(self) -> Self:

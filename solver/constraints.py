@@ -72,6 +72,10 @@ def pose_constraints(problem: Problem, x: Tensor, motion: Trajectory) -> tuple[T
         + ["start_pose"] * 4
         + ["end_pose"] * 4
     )
+    if problem.separate_heading:  # the root's heading at the ends, radians
+        ends_heading = u.heading @ M[[0, -1]].T - problem.headings[:, :2].to(x.dtype)
+        parts.append(ends_heading)
+        names += ["start_pose", "end_pose"]
     return torch.cat(parts, dim=-1), names
 
 
@@ -86,7 +90,11 @@ def key_pose_constraints(problem: Problem, x: Tensor) -> tuple[Tensor, list[str]
     index = torch.tensor(problem.basis.channel_index)
     B_ = torch.tensor(problem.basis.B, dtype=x.dtype)
     wanted = (problem.key_poses[:, :, index].to(x.dtype) - u.mean[:, None]) @ B_
-    return (at_keys - wanted).flatten(1), ["key_pose"] * (P * problem.d)
+    rows, names = (at_keys - wanted).flatten(1), ["key_pose"] * (P * problem.d)
+    if problem.separate_heading:  # the root's heading at each key time, radians
+        heading = u.heading @ problem.key_spline.to(x.dtype).T - problem.headings[:, 2:]
+        rows, names = torch.cat((rows, heading), -1), names + ["key_pose"] * P
+    return rows, names
 
 
 def continuity_constraints(motion: Trajectory) -> tuple[Tensor, list[str]]:

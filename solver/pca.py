@@ -52,7 +52,14 @@ from torch import Tensor
 from solver.contacts import foot_models
 from solver.database import ClipNotFoundError, MotionDatabase
 from solver.motion import Motion
-from solver.preprocess import closest_euler, face_positive_z, remove_rotation_spikes, resample
+from solver.preprocess import (
+    closest_euler,
+    continuous_euler,
+    face_positive_z,
+    remove_rotation_spikes,
+    resample,
+)
+from solver.rotation import euler_to_matrix, matrix_to_euler, without_heading
 from solver.skeleton import ROTATION_CHANNELS, FloatArray, Skeleton
 
 TWO_PI = 2.0 * math.pi
@@ -267,6 +274,30 @@ def prepare_clip(
     return PreparedClip(clip_id, convention, face_positive_z(motion))
 
 
+def without_root_heading(motion: Motion) -> tuple[Motion, FloatArray]:
+    """The motion with its root's heading taken out of every frame (the root's rotation
+    ``Ry(h) R_free`` keeps ``R_free``, continuous in time), and the headings ``h (T,)``
+    radians, unwrapped: the root orientation split as Section 4.1 suggests for large
+    yaw changes, so that a space of turns up to 180 degrees can serve a full turn."""
+    skeleton = motion.skeleton
+    order = skeleton.rotation_order(0)
+    if len(order) != 3:
+        raise ValueError(f"the root needs three rotation channels, has {order!r}")
+    R = euler_to_matrix(torch.from_numpy(_root_angles(motion).copy()), order)
+    free, heading = without_heading(R)
+    values = np.array(motion.channels, copy=True)
+    values[:, list(skeleton.rotation_channel_indices(0))] = continuous_euler(
+        matrix_to_euler(free, order).numpy(), order
+    )
+    return motion.replace(channels=values), np.unwrap(heading.numpy())
+
+
+def _root_angles(motion: Motion) -> FloatArray:
+    return np.asarray(
+        motion.channels[:, list(motion.skeleton.rotation_channel_indices(0))], dtype=np.float64
+    )
+
+
 def angle_vectors(motion: Motion, index: Sequence[int]) -> FloatArray:
     """``(T, n)`` radians: the channels ``index`` of every frame of ``motion``."""
     return np.array(motion.channels[:, list(index)], dtype=np.float64)
@@ -324,7 +355,9 @@ class Basis:
     rotation channels outside the limbs, fixed at ``held_values`` ``(h,)`` radians;
     limb_joints: Equation 3's limbs left to IK. Provenance: clips and their frame counts
     at ``fps``, the skeleton signature and convention, the energy threshold that chose d
-    (None when d was fixed).
+    (None when d was fixed), separate_heading: the poses were fitted with the root's
+    heading taken out (:func:`without_root_heading`), which the motion then carries on
+    its own.
     """
 
     mean: FloatArray
@@ -344,6 +377,7 @@ class Basis:
     skeleton_signature: str
     convention: str
     energy_threshold: float | None = None
+    separate_heading: bool = False
 
     def __post_init__(self) -> None:
         n = len(self.channel_names)
@@ -526,6 +560,7 @@ class Basis:
             "held_index": list(self.held_index),
             "limb_joints": list(self.limb_joints),
             "excluded_joints": list(self.excluded_joints),
+            "separate_heading": self.separate_heading,
         }
 
     def save(self, path: str | os.PathLike[str]) -> None:
@@ -575,6 +610,7 @@ class Basis:
                 skeleton_signature=str(meta["skeleton_signature"]),
                 convention=str(meta["convention"]),
                 energy_threshold=meta["energy_threshold"],
+                separate_heading=bool(meta.get("separate_heading", False)),
             )
         except (KeyError, TypeError, ValueError, UnicodeDecodeError) as exc:
             raise ValueError(f"{path}: malformed basis file ({exc})") from None
@@ -618,12 +654,18 @@ def fit_basis(
     dims: int | None = None,
     exclude_joints: Sequence[str] | None = None,
     limbs: Sequence[str] = (),
+    separate_heading: bool = False,
 ) -> Basis:
     """PCA over the poses of prepared clips (Section 4.1): mean, components, eigenvalues,
     and ``d`` by Equation 2 at ``energy`` unless ``dims`` fixes it. ``limbs`` leaves the
     angles of those limbs out (Equation 3); ``exclude_joints`` defaults to the fingers,
-    thumbs and eyes."""
+    thumbs and eyes; ``separate_heading`` fits the poses with the root's heading taken
+    out (:func:`without_root_heading`)."""
     check_same_skeleton(clips)
+    if separate_heading:
+        clips = [
+            PreparedClip(c.clip_id, c.convention, without_root_heading(c.motion)[0]) for c in clips
+        ]
     skeleton = clips[0].motion.skeleton
     selection = select_channels(skeleton, exclude_joints, limbs)
     names = tuple(channel_name(skeleton, i) for i in selection.index)
@@ -660,6 +702,7 @@ def fit_basis(
         skeleton_signature=skeleton.signature,
         convention=clips[0].convention,
         energy_threshold=None if dims is not None else energy,
+        separate_heading=separate_heading,
     )
 
 
@@ -705,6 +748,7 @@ def build_basis(
     dims: int | None = None,
     exclude_joints: Sequence[str] | None = None,
     limbs: Sequence[str] = (),
+    separate_heading: bool = False,
 ) -> Basis:
     """:func:`fit_basis` over database clips, loaded and prepared at ``fps``. Clips of
     different conventions are refused before any is loaded."""
@@ -724,4 +768,11 @@ def build_basis(
                 "convention only"
             )
     clips = load_prepared(db, clip_ids, fps)
-    return fit_basis(clips, energy=energy, dims=dims, exclude_joints=exclude_joints, limbs=limbs)
+    return fit_basis(
+        clips,
+        energy=energy,
+        dims=dims,
+        exclude_joints=exclude_joints,
+        limbs=limbs,
+        separate_heading=separate_heading,
+    )

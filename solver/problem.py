@@ -82,7 +82,16 @@ from solver.kinematics import forward_kinematics, local_rotations
 from solver.limits import TorqueLimits, torque_limits
 from solver.motion import Motion
 from solver.pca import Basis, build_basis
-from solver.rotation import axis_rotation, euler_alternative, matrix_to_euler, rotation_rates
+from solver.preprocess import closest_euler
+from solver.rotation import (
+    axis_rotation,
+    euler_alternative,
+    euler_to_matrix,
+    heading_angle,
+    matrix_to_euler,
+    rotation_rates,
+    without_heading,
+)
 from solver.selection import select_basis_clips
 from solver.skeleton import Skeleton
 from solver.spline import UniformBSpline
@@ -141,7 +150,10 @@ class Problem:
     ``(B', n)`` its change from the start to the end (module doc); torque_limits: the
     limited joints and their limits; key_poses: ``(B', P, C)`` channels of the spec's
     key poses; key_spline: ``(P, K)`` the spline's evaluation rows at their times;
-    jump_height: ``(B',)`` metres, the requested peak COM height (NaN: none).
+    jump_height: ``(B',)`` metres, the requested peak COM height (NaN: none);
+    headings: ``(B', 2 + P)`` radians, the root headings of the start, end and key poses,
+    unwrapped along the motion (used when the basis takes the heading out: then
+    ``start``, ``end`` and ``key_poses`` hold the poses without it).
 
     ``B'`` is 1 for one job's problem and B for a stack of jobs of one structure
     (:func:`stack_problems`), which differ only in those per-job fields; everything else
@@ -183,6 +195,13 @@ class Problem:
     key_poses: Tensor
     key_spline: Tensor
     jump_height: Tensor
+    headings: Tensor
+
+    @property
+    def separate_heading(self) -> bool:
+        """Whether the root's heading is an unknown spline of its own (the basis holds
+        poses without it)."""
+        return self.basis.separate_heading
 
     @property
     def jobs(self) -> int:
@@ -212,12 +231,15 @@ class Problem:
     def sizes(self) -> dict[str, int]:
         """Unknown block sizes, in the order of the unknown vector."""
         K = self.control_points
-        return {
+        sizes = {
             "coefficients": K * self.d,
             "root": K * 3,
             "swivel": K * 2,
             "pitch": K * 2,
         }
+        if self.separate_heading:
+            sizes["heading"] = K
+        return sizes
 
     @property
     def num_unknowns(self) -> int:
@@ -229,13 +251,15 @@ class Unknowns:
     """The unknown vector split into its blocks, batched: coefficients ``(B, K, d)`` (the
     control points of ``A(t)``), mean ``(B, n)`` (``Qm`` halfway through the motion),
     root ``(B, K, 3)``, swivel ``(B, K, 2)``, pitch ``(B, K, 2)`` (the feet's heel lift
-    about the toe, radians, >= 0: :func:`lower_bounds`)."""
+    about the toe, radians, >= 0: :func:`lower_bounds`), heading ``(B, K)`` radians (empty
+    ``(B, 0)`` when the basis holds the heading)."""
 
     coefficients: Tensor
     mean: Tensor
     root: Tensor
     swivel: Tensor
     pitch: Tensor
+    heading: Tensor
 
 
 def split_unknowns(problem: Problem, x: Tensor) -> Unknowns:
@@ -263,6 +287,7 @@ def split_unknowns(problem: Problem, x: Tensor) -> Unknowns:
         root=parts["root"].reshape(B, K, 3),
         swivel=parts["swivel"].reshape(B, K, 2),
         pitch=parts["pitch"].reshape(B, K, 2),
+        heading=parts["heading"] if "heading" in parts else x.new_zeros(B, 0),
     )
 
 
@@ -377,7 +402,13 @@ def choose_basis(db: MotionDatabase, spec: JobSpec) -> Basis:
         clips = select_basis_clips(db, spec)
     else:
         clips = [c for c in choice.clips if c not in choice.exclude]
-    return build_basis(db, clips, energy=choice.energy, dims=choice.dims)
+    return build_basis(
+        db,
+        clips,
+        energy=choice.energy,
+        dims=choice.dims,
+        separate_heading=choice.heading == "separate",
+    )
 
 
 def initial_root_path(
@@ -427,10 +458,12 @@ def _initial_guess(
     legs: np.ndarray,
     fixed_mean: bool,
     root_path: np.ndarray,
+    headings: tuple[float, float] | None = None,
 ) -> np.ndarray:
     """Section 5: the parameters of the start and end poses, linearly interpolated, the
     root on ``root_path (S, 3)`` (:func:`initial_root_path`); ``legs (2, 4)``: their
-    :func:`pose_leg_parameters`."""
+    :func:`pose_leg_parameters`; ``headings``: the start and end root headings when the
+    heading is an unknown of its own."""
     index = list(basis.channel_index)
     a0, a1 = basis.project(start[index]), basis.project(end[index])
     if not fixed_mean:  # the coordinates C = m + A, about the basis mean at first
@@ -442,6 +475,9 @@ def _initial_guess(
     swivel = spline.fit(times, (1 - w) * legs[0, :2] + w * legs[1, :2])
     pitch = spline.fit(times, (1 - w) * legs[0, 2:] + w * legs[1, 2:]).clip(min=0.0)
     parts = [coefficients.ravel(), root.ravel(), swivel.ravel(), pitch.ravel()]
+    if headings is not None:
+        path = (1 - w) * headings[0] + w * headings[1]
+        parts.append(spline.fit(times, path).ravel())
     return np.concatenate(parts)
 
 
@@ -600,6 +636,7 @@ PER_JOB_FIELDS = (
     "outside_drift",
     "key_poses",
     "jump_height",
+    "headings",
 )
 
 
@@ -631,6 +668,7 @@ def stack_problems(problems: list[Problem]) -> Problem:
         outside_drift=cat("outside_drift"),
         key_poses=cat("key_poses"),
         jump_height=cat("jump_height"),
+        headings=cat("headings"),
     )
 
 
@@ -698,6 +736,13 @@ def build_problem(db: MotionDatabase, spec: JobSpec) -> Problem:
     leg_parameters = np.stack(
         [pose_leg_parameters(skeleton, legs, feet, pose) for pose in (start, end)]  # type: ignore[arg-type]
     )
+    key_fields = _key_pose_fields(spec, skeleton, poses, spline)
+    headings = pose_headings(spec, skeleton, start, end, key_fields["key_poses"][0].numpy())
+    if basis.separate_heading:
+        start, end = pose_without_heading(skeleton, start), pose_without_heading(skeleton, end)
+        key_fields["key_poses"] = float_tensor(
+            [pose_without_heading(skeleton, k) for k in key_fields["key_poses"][0].numpy()]
+        ).reshape(key_fields["key_poses"].shape)
     initial = _initial_guess(
         basis,
         spline,
@@ -707,6 +752,7 @@ def build_problem(db: MotionDatabase, spec: JobSpec) -> Problem:
         leg_parameters,
         spec.solver.fixed_mean,
         initial_root_path(spec, times, start[:3], end[:3]),
+        (float(headings[0]), float(headings[1])) if basis.separate_heading else None,
     )
     return Problem(
         spec=spec,
@@ -728,8 +774,53 @@ def build_problem(db: MotionDatabase, spec: JobSpec) -> Problem:
         jump_height=float_tensor(
             [math.nan if spec.controls.jump_height_m is None else spec.controls.jump_height_m]
         ),
-        **_key_pose_fields(spec, skeleton, poses, spline),
+        headings=float_tensor(headings)[None],
+        **key_fields,
     )
+
+
+def _root_rotation(skeleton: Skeleton, pose: np.ndarray) -> Tensor:
+    angles = pose[list(skeleton.rotation_channel_indices(0))]
+    return euler_to_matrix(
+        torch.from_numpy(np.array(angles, dtype=np.float64)), skeleton.rotation_order(0)
+    )
+
+
+def pose_without_heading(skeleton: Skeleton, pose: np.ndarray) -> np.ndarray:
+    """``pose (C,)`` channels with the root's heading taken out of its rotation (the
+    Euler triple nearest the pose's own), as the basis of
+    :func:`solver.pca.without_root_heading` holds poses."""
+    free, _ = without_heading(_root_rotation(skeleton, pose))
+    index = list(skeleton.rotation_channel_indices(0))
+    order = skeleton.rotation_order(0)
+    out = np.array(pose, dtype=np.float64, copy=True)
+    out[index] = closest_euler(matrix_to_euler(free, order).numpy(), np.zeros(3), order)
+    return out
+
+
+def pose_headings(
+    spec: JobSpec, skeleton: Skeleton, start: np.ndarray, end: np.ndarray, keys: np.ndarray
+) -> np.ndarray:
+    """``(2 + P,)`` radians: the root headings of the start, end and key poses
+    (``keys (P, C)``), unwrapped along the motion: the end's by the spec's
+    ``controls.turn_deg`` where given (a full turn ends facing where it began), else the
+    nearest; each key pose's nearest the start-to-end interpolation at its time."""
+
+    def heading(pose: np.ndarray) -> float:
+        return float(heading_angle(_root_rotation(skeleton, pose)))
+
+    def nearest(angle: float, reference: float) -> float:
+        return angle + 2 * math.pi * round((reference - angle) / (2 * math.pi))
+
+    h0 = heading(start)
+    turn = spec.controls.turn_deg
+    h1 = nearest(heading(end), h0 + (0.0 if turn is None else math.radians(turn)))
+    total = sum(p.duration or 0.0 for p in spec.phases) or 1.0
+    out = [h0, h1]
+    for key, pose in zip(spec.key_poses, keys, strict=True):
+        w = min(max(key.time / total, 0.0), 1.0)
+        out.append(nearest(heading(pose), (1 - w) * h0 + w * h1))
+    return np.array(out, dtype=np.float64)
 
 
 def _key_pose_fields(
@@ -851,12 +942,32 @@ def trajectory(problem: Problem, x: Tensor) -> Trajectory:
         held = torch.tensor(basis.held_values, dtype=x.dtype).expand(x.shape[0], S, -1)
         q = q.index_copy(-1, torch.tensor(basis.held_index), held)
     q = q.index_copy(-1, torch.arange(3), M @ u.root)
+    if problem.separate_heading:
+        q = turned_root(problem.skeleton, q, u.heading @ M.T)
     swivel = M @ u.swivel  # (B, S, 2)
     pitch = M @ u.pitch  # (B, S, 2)
     q, violation, excess = _legs_by_ik(problem, q, swivel, pitch)
     q, gap = _ballistic_flight(problem, q)
     qd, qdd = finite_differences(problem, q)
     return Trajectory(A, q, qd, qdd, relative_motion(problem, q), violation, excess, gap, pitch)
+
+
+def turned_root(skeleton: Skeleton, q: Tensor, heading: Tensor) -> Tensor:
+    """Channels ``q (B, S, C)`` whose root rotation ``R_free`` (without heading) is turned
+    to ``Ry(heading) R_free``, ``heading (B, S)`` radians: the root's Euler triple of
+    the product, on the branch nearest ``R_free``'s angles with the heading added to
+    the Y channel (continuous through any number of turns where Y is the order's first
+    or last axis; with Y in the middle an upright root turning past 90 degrees passes
+    the order's gimbal lock and its triple jumps, as the captured clips' do; the
+    dynamics take the root's rates from its rotation matrices, not these angles)."""
+    index = list(skeleton.rotation_channel_indices(0))
+    order = skeleton.rotation_order(0)
+    free = q[..., index]
+    R = axis_rotation("Y", heading) @ euler_to_matrix(free, order)
+    on_y = torch.tensor([1.0 if axis == "Y" else 0.0 for axis in order], dtype=q.dtype)
+    reference = (free + heading[..., None] * on_y).detach()
+    turned = _nearest_euler(matrix_to_euler(R, order), reference, order)
+    return q.index_copy(-1, torch.tensor(index), turned)
 
 
 def moving_joints(problem: Problem) -> tuple[int, ...]:

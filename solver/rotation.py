@@ -207,6 +207,14 @@ def heading_angle(R: Tensor) -> Tensor:
     return _half_open(torch.atan2(forward[..., 0], forward[..., 2]))
 
 
+def without_heading(R: Tensor) -> tuple[Tensor, Tensor]:
+    """``R (..., 3, 3)`` as ``Ry(h) @ R_free``: returns ``R_free`` (its heading zero) and
+    ``h = heading_angle(R)`` ``(...)``. Left-multiplying a rotation about +Y turns the
+    local +Z axis about the vertical, so ``R_free`` keeps the pitch and roll of ``R``."""
+    h = heading_angle(R)
+    return axis_rotation("Y", -h) @ R, h
+
+
 def _vee_of_skew_part(M: Tensor) -> Tensor:
     """``(..., 3)`` vector of the skew-symmetric part of ``M (..., 3, 3)``."""
     return 0.5 * torch.stack(

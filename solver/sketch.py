@@ -31,7 +31,7 @@ from solver.contacts import ContactPhase, FootContact, contact_phases
 from solver.database import ClipRecord, MotionDatabase
 from solver.dynamics import body_kinematics, momentum
 from solver.ground import foot_geometry
-from solver.kinematics import forward_kinematics
+from solver.kinematics import forward_kinematics, local_rotations
 from solver.motion import Motion
 from solver.preprocess import face_positive_z
 from solver.rotation import heading_angle
@@ -131,15 +131,16 @@ def pose_channels(motion: Motion, frame: int) -> list[float]:
 
 
 def clip_controls(motion: Motion, convention: str, phases: list[Phase]) -> Controls:
-    """Peak COM height (when the clip has a flight), horizontal root travel and turn."""
+    """Peak COM height (when the clip has a flight), horizontal root travel and turn (the
+    root's heading change, unwrapped over the frames)."""
     body = build_body(motion.skeleton, convention)
     q = motion.channels_tensor()
     zero = torch.zeros_like(q)
     com = momentum(body, body_kinematics(body, q, zero, zero)).com.numpy()
     root = motion.root_position()
-    R = forward_kinematics(motion.skeleton, q[[0, -1]]).rotation[:, 0]
-    yaw = heading_angle(R).numpy()
-    turn = math.degrees(math.remainder(float(yaw[1] - yaw[0]), 2 * math.pi))
+    # Unwrapped over every frame: a 265 degree jump turn must not read as -95.
+    yaw = np.unwrap(heading_angle(local_rotations(motion.skeleton, q)[:, 0]).numpy())
+    turn = math.degrees(float(yaw[-1] - yaw[0]))
     return Controls(
         jump_height_m=round(float(com[:, 1].max()), 4)
         if any(p.is_flight for p in phases)
