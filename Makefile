@@ -4,7 +4,7 @@ VENV ?= .venv
 BIN := $(VENV)/bin
 export LOWDIM_MOCAP_DIR ?= $(abspath ../shared/mocap)
 
-.PHONY: venv test lint format bench-io bench-optimizer bench-dynamics bench-synthesis bench-synthesis-ipopt bench-groundtruth bench-dimensions bench-batch bench-service serve studio clean
+.PHONY: venv test lint format bench-io bench-optimizer bench-dynamics bench-synthesis bench-synthesis-ipopt bench-groundtruth bench-turns bench-dimensions bench-batch bench-service serve studio clean
 
 $(BIN)/lowdim: pyproject.toml
 	test -x $(BIN)/python || $(PYTHON) -m venv $(VENV)
@@ -60,6 +60,10 @@ bench-synthesis-ipopt: venv
 
 bench-groundtruth: venv
 	$(BIN)/python -m bench.groundtruth
+
+# The cmu-31 jump turns, each from the other three, the root's heading out of the space.
+bench-turns: venv
+	$(BIN)/python -m bench.groundtruth --turns --heading separate
 
 # Section 5's comparison on 13_11: 6-D with the prior, 20-D with and without, full space.
 bench-dimensions: venv

@@ -1,14 +1,19 @@
 """Synthesized forward jumps against the real ones, leave-one-out.
 
-Run as ``python -m bench.groundtruth [--dims D|full] [--prior W] [CLIP ...]``
-(``make bench-groundtruth``; ``make bench-dimensions`` runs the space comparison). For
+Run as ``python -m bench.groundtruth [--dims D|full] [--prior W] [--turns [--heading
+separate]] [CLIP ...]`` (``make bench-groundtruth``; ``make bench-dimensions`` runs the
+space comparison, ``make bench-turns`` the jump turns). For
 every forward jump of the database's cgspeed-daz convention (or the clips named), sketch
 a spec from the clip (``spec-from-clip``: its poses, contacts, durations and peak COM
 height), synthesize it in a D-dimensional space (default 7) of the *other* jumps of
 that convention (forward and vertical; never the clip itself) with prior weight wP = W
 (default 1), and measure the result against the clip frame by frame
 (:mod:`solver.groundtruth`) and with ``lowdim check``. ``--dims full`` keeps every
-component (the full space of the joint angles, Section 5's comparison).
+component (the full space of the joint angles, Section 5's comparison). ``--turns``
+does the same for the jump turns of the cmu-31 convention (91_46, 91_51, 91_53, 91_58:
+98 to 265 degrees), each from the other three, with ``--heading separate`` taking the
+root's heading out of the space (``basis.heading``), so that 91_58's 265 degrees come
+from turns of at most 176.
 
 Each solve runs under ``LOWDIM_BENCH_SECONDS`` (default 900) of wall time on one torch
 thread. Rows are merged into ``bench/results/groundtruth.json`` by clip, D and W, so
@@ -22,6 +27,7 @@ import json
 import os
 import time
 from pathlib import Path
+from typing import Literal
 
 from bench.common import single_thread_database, single_thread_machine
 from schemas.spec import BasisChoice
@@ -36,6 +42,7 @@ from solver.synthesis import synthesize
 
 RESULTS = Path(__file__).parent / "results"
 CONVENTION, BEHAVIORS = "cgspeed-daz", ("jump_forward", "jump_vertical")
+TURNS_CONVENTION, TURNS = "cmu-31", "jump_turn"
 
 
 def jump_clips(db: MotionDatabase) -> tuple[list[str], list[str]]:
@@ -45,13 +52,25 @@ def jump_clips(db: MotionDatabase) -> tuple[list[str], list[str]]:
     return forward, [r.id for r in records]
 
 
+def turn_clips(db: MotionDatabase) -> list[str]:
+    """The jump turns of the cmu-31 convention, by id."""
+    return [r.id for r in db.index() if r.convention == TURNS_CONVENTION and r.behavior == TURNS]
+
+
 def measure(
-    db: MotionDatabase, clip: str, jumps: list[str], dims: int | None, prior: float, seconds: float
+    db: MotionDatabase,
+    clip: str,
+    jumps: list[str],
+    dims: int | None,
+    prior: float,
+    seconds: float,
+    heading: Literal["in_basis", "separate"] = "in_basis",
 ) -> dict[str, object]:
     """One leave-one-out solve of ``clip`` (module doc); dims None: the full space."""
     basis = [c for c in jumps if c != clip]
     motion = db.load(clip)
-    spec = spec_from_clip(motion, db.get(clip), BasisChoice(clips=basis, dims=dims or 1), clip)
+    choice = BasisChoice(clips=basis, dims=dims or 1, heading=heading)
+    spec = spec_from_clip(motion, db.get(clip), choice, clip)
     d = len(choose_basis(db, spec).channel_index) if dims is None else dims
     spec = spec.model_copy(
         update={
@@ -66,7 +85,7 @@ def measure(
     body = build_body(result.motion.skeleton, db.get(clip).convention, spec.character.mass_kg)
     errors = ground_truth_errors(result.motion, sketch_clip(motion).motion, body)
     check = check_motion(result.motion, spec, body, db=db)
-    key = row_key(clip, d if dims is not None else None, prior)
+    key = row_key(clip, d if dims is not None else None, prior, heading)
     write_bvh(result.motion, RESULTS / "groundtruth" / f"{key.replace(' ', '_')}.bvh")
     return {
         "key": key,
@@ -75,6 +94,8 @@ def measure(
         "dims": d,
         "full_space": dims is None,
         "prior_weight": prior,
+        "heading": heading,
+        "turn_deg": spec.controls.turn_deg,
         "duration_s": round(result.motion.duration, 4),
         "unknowns": int(result.unknowns.numel()),
         "stages": [
@@ -105,8 +126,9 @@ def worst_of(families: dict[str, float], tolerance: float) -> dict[str, float]:
     return dict(sorted(broken, key=lambda kv: -kv[1]))
 
 
-def row_key(clip: str, dims: int | None, prior: float) -> str:
-    return f"{clip} d={'full' if dims is None else dims} wP={prior:g}"
+def row_key(clip: str, dims: int | None, prior: float, heading: str = "in_basis") -> str:
+    key = f"{clip} d={'full' if dims is None else dims} wP={prior:g}"
+    return key if heading == "in_basis" else f"{key} heading={heading}"
 
 
 def print_row(row: dict[str, object]) -> None:
@@ -127,18 +149,23 @@ def main() -> None:
     parser.add_argument("clips", nargs="*", help="forward jumps (default: all)")
     parser.add_argument("--dims", default="7", help="components of the space, or 'full'")
     parser.add_argument("--prior", type=float, default=1.0, help="prior weight wP")
+    parser.add_argument("--turns", action="store_true", help="the cmu-31 jump turns")
+    parser.add_argument("--heading", choices=("in_basis", "separate"), default="in_basis")
     args = parser.parse_args()
     seconds = float(os.environ.get("LOWDIM_BENCH_SECONDS", "900"))
     db = single_thread_database()
     forward, jumps = jump_clips(db)
+    if args.turns:
+        forward = jumps = turn_clips(db)
     clips = args.clips or forward
     unknown = sorted(set(clips) - set(forward))
     if unknown:
-        raise SystemExit(f"not a {CONVENTION} forward jump: {', '.join(unknown)}")
+        kind = f"{TURNS_CONVENTION} jump turn" if args.turns else f"{CONVENTION} forward jump"
+        raise SystemExit(f"not a {kind}: {', '.join(unknown)}")
     dims = None if args.dims == "full" else int(args.dims)
     (RESULTS / "groundtruth").mkdir(parents=True, exist_ok=True)
     for clip in clips:
-        row = measure(db, clip, jumps, dims, args.prior, seconds)
+        row = measure(db, clip, jumps, dims, args.prior, seconds, args.heading)
         print_row(row)
         save_row(row, seconds)
 
