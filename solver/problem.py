@@ -18,7 +18,12 @@ job, are the B-spline control points of
   minimizer over ``m``): the same optimum as with ``m`` unknown, without the seven
   directions of nearly zero curvature that stalled L-BFGS,
 * the root position ``p(t)`` (``K x 3``),
-* the knee swivel of each leg ``P(t)`` (``K x 2``, Section 4.2).
+* the knee swivel of each leg ``P(t)`` (``K x 2``, Section 4.2),
+* with ``basis.heading: separate``, the root's heading ``h(t)`` (``K``): Section 4.1
+  suggests taking the root orientation out of the space for large yaw changes; the
+  basis then holds every pose with its root turned to face +Z, and the root's rotation
+  is ``Ry(h(t)) R_free(t)`` (:func:`turned_root`), so that a space of turns up to 180
+  degrees serves a full turn, which no interpolation inside it reaches.
 
 At the samples where a foot is on the ground its leg's hip, knee and ankle angles are not
 taken from the PCA space but from analytic IK (:mod:`solver.ik`) to the contact target,
