@@ -454,6 +454,35 @@ def initial_root_path(
     return out
 
 
+def initial_heading_path(spec: JobSpec, times: np.ndarray, start: float, end: float) -> np.ndarray:
+    """``(S,)`` radians: the root's initial heading when it is an unknown of its own, the
+    way :func:`initial_root_path` places the root: in every stance phase the start
+    pose's heading offset from the mean facing of the first stance's targets (as the
+    spec writes them, unwrapped) blending linearly into the end pose's offset from the
+    last stance's, about that phase's own facing; across a flight it turns linearly.
+    A jump turns in the air, not over the standing before it."""
+    bounds = phase_bounds(spec)
+    total = float(bounds[-1])
+    facings = [
+        (i, float(np.mean([c.facing_deg for c in p.contacts if c.facing_deg is not None])))
+        for i, p in enumerate(spec.phases)
+        if any(c.facing_deg is not None for c in p.contacts)
+    ]
+    w = times / total
+    if not facings:
+        return (1 - w) * start + w * end
+    first = start - math.radians(facings[0][1])
+    last = end - math.radians(facings[-1][1])
+    anchor_t, anchor_h = [], []
+    for i, facing in facings:
+        for t in (bounds[i], bounds[i + 1]):
+            u = t / total
+            anchor_t.append(t)
+            anchor_h.append(math.radians(facing) + (1 - u) * first + u * last)
+    path: np.ndarray = np.interp(times, anchor_t, anchor_h)
+    return path
+
+
 def _initial_guess(
     basis: Basis,
     spline: UniformBSpline,
@@ -463,12 +492,12 @@ def _initial_guess(
     legs: np.ndarray,
     fixed_mean: bool,
     root_path: np.ndarray,
-    headings: tuple[float, float] | None = None,
+    heading_path: np.ndarray | None = None,
 ) -> np.ndarray:
     """Section 5: the parameters of the start and end poses, linearly interpolated, the
     root on ``root_path (S, 3)`` (:func:`initial_root_path`); ``legs (2, 4)``: their
-    :func:`pose_leg_parameters`; ``headings``: the start and end root headings when the
-    heading is an unknown of its own."""
+    :func:`pose_leg_parameters`; ``heading_path (S,)``: the root's heading when it is an
+    unknown of its own (:func:`initial_heading_path`)."""
     index = list(basis.channel_index)
     a0, a1 = basis.project(start[index]), basis.project(end[index])
     if not fixed_mean:  # the coordinates C = m + A, about the basis mean at first
@@ -480,9 +509,10 @@ def _initial_guess(
     swivel = spline.fit(times, (1 - w) * legs[0, :2] + w * legs[1, :2])
     pitch = spline.fit(times, (1 - w) * legs[0, 2:] + w * legs[1, 2:]).clip(min=0.0)
     parts = [coefficients.ravel(), root.ravel(), swivel.ravel(), pitch.ravel()]
-    if headings is not None:
-        path = (1 - w) * headings[0] + w * headings[1]
-        parts.append(spline.fit(times, path).ravel())
+    if heading_path is not None:
+        heading = spline.fit(times, heading_path[:, None]).ravel()
+        heading[0], heading[-1] = heading_path[0], heading_path[-1]  # clamped: the poses'
+        parts.append(heading)
     return np.concatenate(parts)
 
 
@@ -757,7 +787,9 @@ def build_problem(db: MotionDatabase, spec: JobSpec) -> Problem:
         leg_parameters,
         spec.solver.fixed_mean,
         initial_root_path(spec, times, start[:3], end[:3]),
-        (float(headings[0]), float(headings[1])) if basis.separate_heading else None,
+        initial_heading_path(spec, times, float(headings[0]), float(headings[1]))
+        if basis.separate_heading
+        else None,
     )
     return Problem(
         spec=spec,

@@ -17,7 +17,14 @@ from solver.check import database_poses, resolve_pose
 from solver.database import MotionDatabase
 from solver.kinematics import forward_kinematics, local_rotations
 from solver.pca import Basis, build_basis, load_prepared, without_root_heading
-from solver.problem import build_problem, split_unknowns, stack_problems, trajectory
+from solver.problem import (
+    build_problem,
+    initial_heading_path,
+    phase_bounds,
+    split_unknowns,
+    stack_problems,
+    trajectory,
+)
 from solver.rotation import axis_rotation, heading_angle, without_heading
 from solver.sketch import spec_from_clip
 from solver.synthesis import StageEvaluator
@@ -131,3 +138,16 @@ def test_a_full_turn_more_is_asked_by_the_turn_control(
     assert math.degrees(float(problem.headings[0, 1] - problem.headings[0, 0])) == pytest.approx(
         536, abs=3
     )
+
+
+def test_the_initial_heading_turns_in_the_air(db: MotionDatabase, half_turn: JobSpec) -> None:
+    """The initial guess turns across the flight, as the stances' targets face, not
+    evenly over the standing before and after it."""
+    times = np.linspace(0.0, float(phase_bounds(half_turn)[-1]), 400)
+    path = initial_heading_path(half_turn, times, 0.0, math.radians(176.0))
+    lift_off, touchdown = phase_bounds(half_turn)[1:3]
+    in_air = np.interp(touchdown, times, path) - np.interp(lift_off, times, path)
+    assert path[0] == 0.0 and path[-1] == pytest.approx(math.radians(176.0))
+    assert in_air > 0.9 * math.radians(176.0)
+    standing = path[times <= lift_off]
+    assert float(np.ptp(standing)) < 0.05 * math.radians(176.0)
