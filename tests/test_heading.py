@@ -13,6 +13,7 @@ import torch
 from scipy.spatial.transform import Rotation
 
 from schemas.spec import BasisChoice, JobSpec
+from solver.bvh import format_bvh, parse_bvh
 from solver.check import database_poses, resolve_pose
 from solver.database import MotionDatabase
 from solver.kinematics import forward_kinematics, local_rotations
@@ -27,7 +28,7 @@ from solver.problem import (
 )
 from solver.rotation import axis_rotation, heading_angle, without_heading
 from solver.sketch import spec_from_clip
-from solver.synthesis import StageEvaluator
+from solver.synthesis import StageEvaluator, sample_motion
 
 TURN_BASIS = ["91_46", "91_51"]  # jump turns of 98 and 92 degrees
 
@@ -151,3 +152,16 @@ def test_the_initial_heading_turns_in_the_air(db: MotionDatabase, half_turn: Job
     assert in_air > 0.9 * math.radians(176.0)
     standing = path[times <= lift_off]
     assert float(np.ptp(standing)) < 0.05 * math.radians(176.0)
+
+
+def test_the_360_example_turns_a_full_circle_in_its_bvh(db: MotionDatabase) -> None:
+    """The example's initial guess, written out as BVH frames at 30 fps and read back,
+    turns 360 degrees: the output path composes the heading as the solver's samples do."""
+    example = Path(__file__).parent.parent / "examples" / "jump_turn_360.json"
+    spec = JobSpec.model_validate_json(example.read_text(encoding="utf-8"))
+    problem = build_problem(db, spec)
+    assert problem.separate_heading and max(problem.basis.clips) == "91_53"
+    motion = parse_bvh(format_bvh(sample_motion(problem, problem.initial[0], 30.0)))
+    R = local_rotations(motion.skeleton, motion.channels_tensor())[:, 0]
+    heading = np.unwrap(heading_angle(R).numpy())
+    assert math.degrees(heading[-1] - heading[0]) == pytest.approx(360.0, abs=0.5)
