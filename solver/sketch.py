@@ -94,26 +94,47 @@ def _facing_deg(motion: Motion, joint: int, start: int, stop: int) -> float:
     return math.degrees(math.atan2(np.sin(yaw).mean(), np.cos(yaw).mean()))
 
 
+def _contact_spans(phases: tuple[ContactPhase, ...], side: int) -> list[tuple[int, int]]:
+    """Per phase, the frames ``[start, stop)`` of the whole contact of foot ``side`` that
+    the phase is part of (the phases it stays down through, together)."""
+    spans = [(p.start, p.stop) for p in phases]
+    i = 0
+    while i < len(phases):
+        if _state(phases[i], side) == "none":
+            i += 1
+            continue
+        j = i
+        while j + 1 < len(phases) and _state(phases[j + 1], side) != "none":
+            j += 1
+        for k in range(i, j + 1):
+            spans[k] = (phases[i].start, phases[j].stop)
+        i = j + 1
+    return spans
+
+
 def phases_from_sketch(sketch: ClipSketch) -> list[Phase]:
-    """Spec phases with fixed durations, contact parts, positions and facing."""
+    """Spec phases with fixed durations, contact parts, positions and facing. A foot that
+    stays down through several phases gets one place and facing for all of them, taken
+    over its whole contact: a foot in contact cannot move (:mod:`solver.feasibility`),
+    though a captured one may pivot a few degrees, as 91_58's landing foot turns 9."""
     feet = foot_geometry(sketch.motion.skeleton)
     dt = sketch.motion.frame_time
+    spans = [_contact_spans(sketch.phases, side) for side in range(2)]
     out = []
-    for phase in sketch.phases:
+    for i, phase in enumerate(sketch.phases):
         contacts = []
         for side in range(2):
             state = _state(phase, side)
             if state == "none":
                 continue
-            centre = sketch.foot_centres[phase.start : phase.stop, side].mean(axis=0)
+            start, stop = spans[side][i]
+            centre = sketch.foot_centres[start:stop, side].mean(axis=0)
             contacts.append(
                 ContactTarget(
                     limb=_LIMBS[side],
                     part=_PART[state],
                     position=(round(float(centre[0]), 4), round(float(centre[2]), 4)),
-                    facing_deg=round(
-                        _facing_deg(sketch.motion, feet[side].joint, phase.start, phase.stop), 2
-                    ),
+                    facing_deg=round(_facing_deg(sketch.motion, feet[side].joint, start, stop), 2),
                 )
             )
         out.append(Phase(contacts=contacts, duration=round((phase.stop - phase.start) * dt, 6)))

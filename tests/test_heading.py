@@ -16,6 +16,7 @@ from schemas.spec import BasisChoice, JobSpec
 from solver.bvh import format_bvh, parse_bvh
 from solver.check import database_poses, resolve_pose
 from solver.database import MotionDatabase
+from solver.feasibility import problem_conflicts
 from solver.kinematics import forward_kinematics, local_rotations
 from solver.pca import Basis, build_basis, load_prepared, without_root_heading
 from solver.problem import (
@@ -165,3 +166,16 @@ def test_the_360_example_turns_a_full_circle_in_its_bvh(db: MotionDatabase) -> N
     R = local_rotations(motion.skeleton, motion.channels_tensor())[:, 0]
     heading = np.unwrap(heading_angle(R).numpy())
     assert math.degrees(heading[-1] - heading[0]) == pytest.approx(360.0, abs=0.5)
+
+
+def test_a_foot_down_through_phases_keeps_one_target(db: MotionDatabase) -> None:
+    """91_58's landing foot pivots 9 degrees while down through two phases: the sketch
+    gives it one place and facing for both, so the spec asks nothing impossible."""
+    made = spec_from_clip(db.load("91_58"), db.get("91_58"), BasisChoice(clips=TURN_BASIS), "91_58")
+    for before, after in zip(made.phases, made.phases[1:], strict=False):
+        kept = {c.limb: c for c in before.contacts}
+        for contact in after.contacts:
+            if contact.limb in kept:
+                assert contact.position == kept[contact.limb].position
+                assert contact.facing_deg == kept[contact.limb].facing_deg
+    assert problem_conflicts(build_problem(db, made)) == ()
