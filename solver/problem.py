@@ -852,7 +852,7 @@ def pose_headings(
     h0 = heading(start)
     turn = spec.controls.turn_deg
     h1 = nearest(heading(end), h0 + (0.0 if turn is None else math.radians(turn)))
-    total = sum(p.duration or 0.0 for p in spec.phases) or 1.0
+    total = float(phase_bounds(spec)[-1])
     out = [h0, h1]
     for key, pose in zip(spec.key_poses, keys, strict=True):
         w = min(max(key.time / total, 0.0), 1.0)
