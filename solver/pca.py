@@ -274,28 +274,30 @@ def prepare_clip(
     return PreparedClip(clip_id, convention, face_positive_z(motion))
 
 
-def without_root_heading(motion: Motion) -> tuple[Motion, FloatArray]:
-    """The motion with its root's heading taken out of every frame (the root's rotation
-    ``Ry(h) R_free`` keeps ``R_free``, continuous in time), and the headings ``h (T,)``
-    radians, unwrapped: the root orientation split as Section 4.1 suggests for large
-    yaw changes, so that a space of turns up to 180 degrees can serve a full turn."""
-    skeleton = motion.skeleton
+def root_without_heading(skeleton: Skeleton, channels: FloatArray) -> tuple[FloatArray, FloatArray]:
+    """Channels ``(T, C)`` with the root's heading taken out of its rotation (``Ry(h)
+    R_free`` keeps ``R_free``, each frame's Euler triple nearest zero), and the headings
+    ``h (T,)`` radians in ``(-pi, pi]``."""
     order = skeleton.rotation_order(0)
     if len(order) != 3:
         raise ValueError(f"the root needs three rotation channels, has {order!r}")
-    R = euler_to_matrix(torch.from_numpy(_root_angles(motion).copy()), order)
-    free, heading = without_heading(R)
-    values = np.array(motion.channels, copy=True)
-    values[:, list(skeleton.rotation_channel_indices(0))] = continuous_euler(
-        matrix_to_euler(free, order).numpy(), order
-    )
-    return motion.replace(channels=values), np.unwrap(heading.numpy())
+    index = list(skeleton.rotation_channel_indices(0))
+    values = np.array(channels, dtype=np.float64, copy=True)
+    free, heading = without_heading(euler_to_matrix(torch.from_numpy(values[:, index]), order))
+    values[:, index] = closest_euler(matrix_to_euler(free, order).numpy(), np.zeros(3), order)
+    return values, heading.numpy()
 
 
-def _root_angles(motion: Motion) -> FloatArray:
-    return np.asarray(
-        motion.channels[:, list(motion.skeleton.rotation_channel_indices(0))], dtype=np.float64
-    )
+def without_root_heading(motion: Motion) -> tuple[Motion, FloatArray]:
+    """The motion with its root's heading taken out of every frame
+    (:func:`root_without_heading`, continuous in time), and the headings ``h (T,)``
+    radians, unwrapped: the root orientation split as Section 4.1 suggests for large
+    yaw changes, so that a space of turns up to 180 degrees can serve a full turn."""
+    skeleton = motion.skeleton
+    values, heading = root_without_heading(skeleton, motion.channels)
+    index = list(skeleton.rotation_channel_indices(0))
+    values[:, index] = continuous_euler(values[:, index], skeleton.rotation_order(0))
+    return motion.replace(channels=values), np.unwrap(heading)
 
 
 def angle_vectors(motion: Motion, index: Sequence[int]) -> FloatArray:

@@ -86,16 +86,13 @@ from solver.ik import (
 from solver.kinematics import forward_kinematics, local_rotations
 from solver.limits import TorqueLimits, torque_limits
 from solver.motion import Motion
-from solver.pca import Basis, build_basis
-from solver.preprocess import closest_euler
+from solver.pca import Basis, build_basis, root_without_heading
 from solver.rotation import (
     axis_rotation,
     euler_alternative,
     euler_to_matrix,
-    heading_angle,
     matrix_to_euler,
     rotation_rates,
-    without_heading,
 )
 from solver.selection import select_basis_clips
 from solver.skeleton import Skeleton
@@ -816,22 +813,11 @@ def build_problem(db: MotionDatabase, spec: JobSpec) -> Problem:
     )
 
 
-def _root_rotation(skeleton: Skeleton, pose: np.ndarray) -> Tensor:
-    angles = pose[list(skeleton.rotation_channel_indices(0))]
-    return euler_to_matrix(
-        torch.from_numpy(np.array(angles, dtype=np.float64)), skeleton.rotation_order(0)
-    )
-
-
 def pose_without_heading(skeleton: Skeleton, pose: np.ndarray) -> np.ndarray:
-    """``pose (C,)`` channels with the root's heading taken out of its rotation (the
-    Euler triple nearest the pose's own), as the basis of
-    :func:`solver.pca.without_root_heading` holds poses."""
-    free, _ = without_heading(_root_rotation(skeleton, pose))
-    index = list(skeleton.rotation_channel_indices(0))
-    order = skeleton.rotation_order(0)
-    out = np.array(pose, dtype=np.float64, copy=True)
-    out[index] = closest_euler(matrix_to_euler(free, order).numpy(), np.zeros(3), order)
+    """``pose (C,)`` channels with the root's heading taken out of its rotation, as the
+    basis of :func:`solver.pca.without_root_heading` holds poses."""
+    free, _ = root_without_heading(skeleton, pose[None])
+    out: np.ndarray = free[0]
     return out
 
 
@@ -844,7 +830,7 @@ def pose_headings(
     nearest; each key pose's nearest the start-to-end interpolation at its time."""
 
     def heading(pose: np.ndarray) -> float:
-        return float(heading_angle(_root_rotation(skeleton, pose)))
+        return float(root_without_heading(skeleton, pose[None])[1][0])
 
     def nearest(angle: float, reference: float) -> float:
         return angle + 2 * math.pi * round((reference - angle) / (2 * math.pi))
