@@ -254,6 +254,13 @@ def synth_command(
     spec_path: Annotated[Path, typer.Argument(help="Job spec (JSON).", metavar="SPEC.json")],
     output: Annotated[Path, typer.Option("-o", "--output", help="BVH file to write.")],
     report: Annotated[Path | None, typer.Option(help="Also write a JSON report here.")] = None,
+    solved_spec: Annotated[
+        Path | None,
+        typer.Option(
+            help="Also write the spec with every open phase duration as solved "
+            "(what `lowdim check` needs for a spec with open durations)."
+        ),
+    ] = None,
     mocap_dir: MocapDir = None,
 ) -> None:
     """Synthesize the motion of a job spec and write it as BVH on the character's
@@ -263,6 +270,9 @@ def synth_command(
     Exits 0 only when both stages converged; the best motion is written either way.
 
     Example: lowdim synth jump.json -o jump.bvh --report jump.report.json
+
+    A spec with open phase durations: `--solved-spec solved.json` writes the durations
+    chosen, and `lowdim check jump.bvh --spec solved.json` checks the result.
     """
     spec = _read_spec(spec_path)
     db = open_database(mocap_dir, exit_code=2)
@@ -286,6 +296,9 @@ def synth_command(
     summary = synthesis_report(result, db)
     if report is not None:
         report.write_text(json.dumps(summary, indent=2) + "\n", encoding="utf-8")
+    if solved_spec is not None:
+        solved = result.solved_spec.model_dump_json(indent=2, exclude_none=True)
+        solved_spec.write_text(solved + "\n", encoding="utf-8")
     for s in result.stages:
         typer.echo(
             f"stage {s.stage}: {s.status}, {s.iterations} iterations, objective {s.objective:.5g}, "

@@ -32,7 +32,7 @@ def synthesis_report(
 ) -> dict[str, Any]:
     """Stages, objective terms, the basis (its clips, chosen by the spec or by ``auto``,
     and d), body model, validity and time series of one solve."""
-    spec = result.spec
+    spec = result.solved_spec
     record = db.get(spec.character.clip)
     body = build_body(result.motion.skeleton, record.convention, spec.character.mass_kg)
     check = check if check is not None else check_motion(result.motion, spec, body, db=db)
@@ -51,6 +51,8 @@ def synthesis_report(
             },
         },
         "basis": {"clips": list(result.basis_clips), "dims": result.basis_dims},
+        "durations_s": [round(d, 6) for d in result.durations],
+        "solved_spec": spec.model_dump(mode="json", exclude_none=True),
         "stages": [asdict(s) for s in result.stages],
         "conflicts": [asdict(c) for c in result.conflicts],
         "objective_terms": result.terms,

@@ -162,8 +162,9 @@ def spec_schedule(spec: JobSpec, num_frames: int, frame_time: float) -> ContactS
     for i, phase in enumerate(spec.phases):
         if phase.duration is None:
             raise ValueError(
-                f"phases[{i}] has no fixed duration; check needs the duration of every phase "
-                "(a solve's report states the durations it chose)"
+                f"phases[{i}] has no fixed duration; check needs the duration of every phase: "
+                "check against the solved spec (`lowdim synth --solved-spec`, or the "
+                "report's solved_spec)"
             )
         hands = [c.limb for c in phase.contacts if c.limb.endswith("_hand")]
         if hands:

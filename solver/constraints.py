@@ -28,6 +28,7 @@ from solver.dynamics import InverseDynamicsResult, dynamics_layout, momentum
 from solver.ground import above_feet, heel_lift_support
 from solver.objective import G, StanceGround, actuated_torques, stance_ground
 from solver.problem import Problem, Trajectory, split_unknowns
+from solver.timing import MIN_RATE
 
 SOFTMAX_SHARPNESS = 200.0  # 1/m: the soft maximum of COM height is within ~5 mm of the max
 # Metres: a joint's centre lies inside the body, this far at least from its surface.
@@ -233,6 +234,15 @@ def reach_constraints(motion: Trajectory) -> tuple[Tensor, list[str]]:
     return flat, ["contact_reach"] * flat.shape[1]
 
 
+def clock_rate_constraints(problem: Problem, motion: Trajectory) -> tuple[Tensor, list[str]]:
+    """With open phase durations, the warp's clock rates at the phase centres stay at
+    least :data:`~solver.timing.MIN_RATE` (time runs forward; :mod:`solver.timing`)."""
+    if not problem.open_phases:
+        return motion.durations[:, :0], []
+    rates = motion.durations @ problem.node_rates.to(motion.durations.dtype).T  # (B, P)
+    return MIN_RATE - rates, ["clock_rate"] * rates.shape[1]
+
+
 def knee_constraints(motion: Trajectory) -> tuple[Tensor, list[str]]:
     """Joint-angle limit of the stance knees (radians beyond the limit <= 0)."""
     flat = motion.knee_excess.flatten(1)
@@ -264,6 +274,7 @@ def constraints(
         reach_constraints(motion),
         knee_constraints(motion),
         clearance_constraints(problem, dynamics),
+        clock_rate_constraints(problem, motion),
     ]
     early_ground = problem.spec.solver.stage1_ground_forces
     if stage == 2 or early_ground:

@@ -30,7 +30,7 @@ from solver.dynamics import (
     momentum,
 )
 from solver.ground import FootWrenches, heel_lift_support, split_ground_wrench
-from solver.problem import Problem, Trajectory
+from solver.problem import Problem, Trajectory, sample_weights
 
 G = float(-GRAVITY[1])
 
@@ -127,7 +127,7 @@ def objective_terms(
 ) -> ObjectiveTerms:
     """Equations 5-8 for a batch of trajectories (``ground``: :func:`stance_ground` of
     them, when already computed)."""
-    dt = problem.quadrature.to(motion.q.dtype)  # (S,) seconds per sample
+    dt = sample_weights(problem, motion.timing)  # (B, S) seconds per sample
     weight_metre = problem.body.total_mass * G
     if ground is None:
         ground = stance_ground(problem, dynamics, motion.pitch)

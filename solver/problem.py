@@ -97,6 +97,12 @@ from solver.rotation import (
 from solver.selection import select_basis_clips
 from solver.skeleton import Skeleton
 from solver.spline import UniformBSpline
+from solver.timing import (
+    Timing,
+    nominal_timing,
+    warp_matrices,
+    warped_timing,
+)
 
 SIDES = ("left", "right")
 # Seconds over which a leg's IK correction fades after lift-off and before touchdown, so
@@ -131,9 +137,13 @@ def blend_layout(times: np.ndarray, down: np.ndarray) -> tuple[np.ndarray, np.nd
 class Problem:
     """Everything constant about one job, built once (see module doc).
 
-    times: ``(S,)`` seconds; quadrature: ``(S,)`` trapezoid weights (seconds) of the
-    integrals of Equations 6-8; d1, d2: ``(S, S)`` first and second difference matrices
-    on ``times``; down: ``(S, 2)`` bool, feet in contact per sample; flight: ``(S,)``
+    times: ``(S,)`` seconds on the nominal grid (every open phase at its nominal
+    duration); clock, rate, rate_slope: ``(S, P)`` the linear maps from the phases'
+    durations to each sample's physical time, ``dt/dtau`` and ``d2t/dtau2``, and
+    node_rates: ``(P, P)`` to the rates at the phase centres (:mod:`solver.timing`);
+    quadrature: ``(S,)`` trapezoid weights (seconds) of the integrals of Equations 6-8
+    on the nominal grid; d1, d2: ``(S, S)`` first and second difference matrices on
+    ``times``; down: ``(S, 2)`` bool, feet in contact per sample; flight: ``(S,)``
     bool, no foot down; flight_phase: ``(S,)`` the flight (``0..F-1``) each flight
     sample is in, -1 elsewhere; flight_window: ``(F, 2)`` seconds of lift-off and
     touchdown; lift_off, touchdown: ``(F,)`` their samples; velocity_stencil,
@@ -169,6 +179,10 @@ class Problem:
     feet: tuple[FootGeometry, FootGeometry]
     legs: tuple[LegChain, LegChain]
     times: Tensor
+    clock: Tensor
+    rate: Tensor
+    rate_slope: Tensor
+    node_rates: Tensor
     quadrature: Tensor
     d1: Tensor
     d2: Tensor
@@ -241,7 +255,14 @@ class Problem:
         }
         if self.separate_heading:
             sizes["heading"] = K
+        if self.open_phases:
+            sizes["durations"] = len(self.open_phases)
         return sizes
+
+    @property
+    def open_phases(self) -> tuple[int, ...]:
+        """The phases whose durations are unknowns (:func:`open_phases`)."""
+        return open_phases(self.spec)
 
     @property
     def num_unknowns(self) -> int:
@@ -254,7 +275,8 @@ class Unknowns:
     control points of ``A(t)``), mean ``(B, n)`` (``Qm`` halfway through the motion),
     root ``(B, K, 3)``, swivel ``(B, K, 2)``, pitch ``(B, K, 2)`` (the feet's heel lift
     about the toe, radians, >= 0: :func:`lower_bounds`), heading ``(B, K)`` radians (empty
-    ``(B, 0)`` when the basis holds the heading)."""
+    ``(B, 0)`` when the basis holds the heading), durations ``(B, P)`` seconds of every
+    phase (the spec's where fixed); timing: the samples' physical time under them."""
 
     coefficients: Tensor
     mean: Tensor
@@ -262,6 +284,8 @@ class Unknowns:
     swivel: Tensor
     pitch: Tensor
     heading: Tensor
+    durations: Tensor
+    timing: Timing
 
 
 def split_unknowns(problem: Problem, x: Tensor) -> Unknowns:
@@ -273,11 +297,16 @@ def split_unknowns(problem: Problem, x: Tensor) -> Unknowns:
     sizes = problem.sizes()
     parts = dict(zip(sizes, torch.split(x, list(sizes.values()), dim=-1), strict=True))
     B, K = x.shape[0], problem.control_points
+    durations, timing = phase_timing(problem, parts.get("durations", x.new_zeros(B, 0)))
     coefficients = parts["coefficients"].reshape(B, K, problem.d)
     if problem.fixed_mean:
         mean = torch.tensor(problem.basis.mean, dtype=x.dtype).expand(B, -1)
     else:
-        average = time_average(problem).to(x.dtype) @ coefficients  # (B, d)
+        if timing.warped:
+            weights = time_average(problem, timing)
+            average = (weights[:, None, :] @ coefficients)[:, 0]  # (B, d)
+        else:
+            average = time_average(problem).to(x.dtype) @ coefficients  # (B, d)
         coefficients = coefficients - average[:, None, :]
         mean = (
             problem.mean_outside.to(x.dtype)
@@ -290,14 +319,37 @@ def split_unknowns(problem: Problem, x: Tensor) -> Unknowns:
         swivel=parts["swivel"].reshape(B, K, 2),
         pitch=parts["pitch"].reshape(B, K, 2),
         heading=parts["heading"] if "heading" in parts else x.new_zeros(B, 0),
+        durations=durations,
+        timing=timing,
     )
 
 
-def time_average(problem: Problem) -> Tensor:
-    """``(K,)`` weights of the spline's control points in its average over the motion
-    (the trapezoid rule on the samples), summing to 1."""
-    weights = problem.quadrature @ problem.spline
-    return weights / weights.sum()
+def phase_timing(problem: Problem, open_durations: Tensor) -> tuple[Tensor, Timing]:
+    """Every phase's duration ``(B, P)`` (the open ones from ``open_durations (B, P_open)``)
+    and the samples' physical time under them (:mod:`solver.timing`)."""
+    B = open_durations.shape[0]
+    nominal = torch.tensor(nominal_durations(problem.spec), dtype=open_durations.dtype)
+    durations = nominal.expand(B, -1)
+    if not problem.open_phases:
+        return durations, nominal_timing(problem.times.to(open_durations.dtype), B)
+    durations = durations.index_copy(1, torch.tensor(problem.open_phases), open_durations)
+    return durations, warped_timing(problem.clock, problem.rate, problem.rate_slope, durations)
+
+
+def sample_weights(problem: Problem, timing: Timing) -> Tensor:
+    """``(B, S)`` seconds: the trapezoid weights of the integrals in physical time."""
+    return problem.quadrature.to(timing.rate.dtype) * timing.rate
+
+
+def time_average(problem: Problem, timing: Timing | None = None) -> Tensor:
+    """Weights of the spline's control points in its average over the motion (the
+    trapezoid rule on the samples, in physical time under ``timing``), summing to 1:
+    ``(K,)``, or ``(B, K)`` with a timing."""
+    if timing is None:
+        weights = problem.quadrature @ problem.spline
+        return weights / weights.sum()
+    batched = sample_weights(problem, timing) @ problem.spline.to(timing.rate.dtype)
+    return batched / batched.sum(-1, keepdim=True)
 
 
 def lower_bounds(problem: Problem) -> Tensor:
@@ -306,8 +358,27 @@ def lower_bounds(problem: Problem) -> Tensor:
     toe's level), -inf elsewhere."""
     bounds = []
     for name, size in problem.sizes().items():
-        bounds.append(torch.full((size,), 0.0 if name == "pitch" else -math.inf))
+        if name == "durations":
+            phases = problem.spec.phases
+            bounds.append(float_tensor([phases[i].min_duration for i in problem.open_phases]))
+        else:
+            bounds.append(torch.full((size,), 0.0 if name == "pitch" else -math.inf))
     return torch.cat(bounds).to(torch.float64)
+
+
+def upper_bounds(problem: Problem) -> Tensor | None:
+    """``(N,)`` upper bounds of the unknowns: the open phases' ``max_duration``, +inf
+    elsewhere; None when no phase is open (no upper bound at all)."""
+    if not problem.open_phases:
+        return None
+    bounds = []
+    for name, size in problem.sizes().items():
+        if name == "durations":
+            phases = problem.spec.phases
+            bounds.append(float_tensor([phases[i].max_duration for i in problem.open_phases]))
+        else:
+            bounds.append(torch.full((size,), math.inf, dtype=torch.float64))
+    return torch.cat(bounds)
 
 
 # -- building a problem ---------------------------------------------------------------
@@ -316,14 +387,27 @@ def lower_bounds(problem: Problem) -> Tensor:
 PROBE_STEP = 1.0 / 600.0
 
 
+def nominal_durations(spec: JobSpec) -> np.ndarray:
+    """``(P,)`` seconds: each phase's duration, an open one's the middle of its bounds
+    (the grid the problem is built on; :mod:`solver.timing`)."""
+    return np.array(
+        [
+            0.5 * (p.min_duration + p.max_duration) if p.duration is None else float(p.duration)
+            for p in spec.phases
+        ],
+        dtype=np.float64,
+    )
+
+
+def open_phases(spec: JobSpec) -> tuple[int, ...]:
+    """The phases whose durations are unknowns of the solve."""
+    return tuple(i for i, p in enumerate(spec.phases) if p.duration is None)
+
+
 def phase_bounds(spec: JobSpec) -> np.ndarray:
-    """``(P + 1,)`` start times of the phases and the end time, seconds."""
-    durations = [p.duration for p in spec.phases]
-    if any(d is None for d in durations):
-        raise ValueError(
-            "phases with free durations are not solved yet: give every phase a duration"
-        )
-    return np.cumsum([0.0, *[float(d) for d in durations if d is not None]])
+    """``(P + 1,)`` start times of the phases and the end time, seconds, on the nominal
+    grid (:func:`nominal_durations`)."""
+    return np.cumsum(np.concatenate(([0.0], nominal_durations(spec))))
 
 
 def phase_samples(spec: JobSpec) -> np.ndarray:
@@ -636,8 +720,13 @@ def grid_fields(spec: JobSpec, times: np.ndarray, control_points: int) -> dict[s
     if windows.size and np.abs(times[nearest] - windows).max() > TIME_EPS:
         raise ValueError("the sample times must include every lift-off and touchdown")
     stencil, weights = velocity_stencils(times, nearest[:, 0], nearest[:, 1])
+    warp = warp_matrices(phase_bounds(spec), times)
     return {
         "times": float_tensor(times),
+        "clock": float_tensor(warp.clock),
+        "rate": float_tensor(warp.rate),
+        "rate_slope": float_tensor(warp.slope),
+        "node_rates": float_tensor(warp.node_rates),
         "quadrature": float_tensor(trapezoid_weights(times)),
         "d1": float_tensor(d1),
         "d2": float_tensor(d2),
@@ -788,6 +877,8 @@ def build_problem(db: MotionDatabase, spec: JobSpec) -> Problem:
         if basis.separate_heading
         else None,
     )
+    if open_phases(spec):
+        initial = np.concatenate((initial, nominal_durations(spec)[list(open_phases(spec))]))
     return Problem(
         spec=spec,
         skeleton=skeleton,
@@ -850,6 +941,11 @@ def _key_pose_fields(
     spec: JobSpec, skeleton: Skeleton, poses: PoseSource, spline: UniformBSpline
 ) -> dict[str, Tensor]:
     """``key_poses (1, P, C)`` and ``key_spline (P, K)`` of the spec's key poses."""
+    if spec.key_poses and open_phases(spec):
+        raise ValueError(
+            "key_poses with open phase durations are not solved yet: a key pose's time "
+            "would move with the durations; give every phase a duration"
+        )
     total = float(spline.t1)
     channels = [
         resolve_pose(key, skeleton, poses, f"key_poses[{k}]")
@@ -905,7 +1001,9 @@ class Trajectory:
     knee_excess: ``(B, S, 2)`` radians of IK knee flexion beyond the knee limit in stance
     (negative: within it; 0 where the foot is up); velocity_gap: ``(B, F, 2, 3)`` m/s,
     the stance centre of mass's velocity (one-sided differences over stance samples) less
-    the parabola's, at lift-off and touchdown; pitch: ``(B, S, 2)`` radians of heel lift.
+    the parabola's, at lift-off and touchdown; pitch: ``(B, S, 2)`` radians of heel lift;
+    durations: ``(B, P)`` seconds of the phases; timing: the samples' physical time
+    (:mod:`solver.timing`), which the differences above are taken in.
     """
 
     coefficients: Tensor
@@ -917,6 +1015,8 @@ class Trajectory:
     knee_excess: Tensor
     velocity_gap: Tensor
     pitch: Tensor
+    durations: Tensor
+    timing: Timing
 
     @property
     def reach_violation(self) -> Tensor:
@@ -924,12 +1024,13 @@ class Trajectory:
         return self.reach_excess.clamp_min(0.0)
 
 
-def finite_differences(problem: Problem, x: Tensor) -> tuple[Tensor, Tensor]:
-    """First and second differences of ``x (B, S, ...)`` along the samples."""
+def finite_differences(problem: Problem, x: Tensor, timing: Timing) -> tuple[Tensor, Tensor]:
+    """First and second time derivatives of ``x (B, S, ...)`` by differences along the
+    nominal samples and the chain rule of ``timing`` (:mod:`solver.timing`)."""
     flat = x.flatten(2)
     d1 = torch.einsum("ts,bsc->btc", problem.d1.to(x.dtype), flat).reshape(x.shape)
     d2 = torch.einsum("ts,bsc->btc", problem.d2.to(x.dtype), flat).reshape(x.shape)
-    return d1, d2
+    return timing.derivatives(d1, d2)
 
 
 def _nearest_euler(angles: Tensor, reference: Tensor, order: str) -> Tensor:
@@ -970,9 +1071,21 @@ def trajectory(problem: Problem, x: Tensor) -> Trajectory:
     swivel = M @ u.swivel  # (B, S, 2)
     pitch = M @ u.pitch  # (B, S, 2)
     q, violation, excess = _legs_by_ik(problem, q, swivel, pitch)
-    q, gap = _ballistic_flight(problem, q)
-    qd, qdd = finite_differences(problem, q)
-    return Trajectory(A, q, qd, qdd, relative_motion(problem, q), violation, excess, gap, pitch)
+    q, gap = _ballistic_flight(problem, q, u.timing)
+    qd, qdd = finite_differences(problem, q, u.timing)
+    return Trajectory(
+        A,
+        q,
+        qd,
+        qdd,
+        relative_motion(problem, q, u.timing),
+        violation,
+        excess,
+        gap,
+        pitch,
+        u.durations,
+        u.timing,
+    )
 
 
 def turned_root(skeleton: Skeleton, q: Tensor, heading: Tensor) -> Tensor:
@@ -1006,24 +1119,30 @@ def moving_joints(problem: Problem) -> tuple[int, ...]:
     return tuple(sorted(moved.union(dynamics_layout(problem.body).joints)))
 
 
-def relative_motion(problem: Problem, q: Tensor) -> RelativeMotion:
+def relative_motion(problem: Problem, q: Tensor, timing: Timing) -> RelativeMotion:
     """The moving joints' relative motions of channels ``q (B, S, C)``: rotations and
-    their finite differences (:func:`solver.rotation.rotation_rates`)."""
+    their finite differences in the time of ``timing``
+    (:func:`solver.rotation.rotation_rates`)."""
     joints = moving_joints(problem)
     R = local_rotations(problem.skeleton, q, joints)  # (B, S, R, 3, 3)
-    R_dot, R_ddot = finite_differences(problem, R)
+    R_dot, R_ddot = finite_differences(problem, R, timing)
     return RelativeMotion(joints, R, *rotation_rates(R, R_dot, R_ddot))
 
 
-def _ballistic_flight(problem: Problem, q: Tensor) -> tuple[Tensor, Tensor]:
+def _ballistic_flight(problem: Problem, q: Tensor, timing: Timing) -> tuple[Tensor, Tensor]:
     """Root positions at flight samples from the parabola through the stance centres of
     mass at lift-off and touchdown, and the angles; and the stance velocities less the
-    parabola's ``(B, F, 2, 3)``."""
+    parabola's ``(B, F, 2, 3)``; in the physical time of ``timing``."""
     F, B = problem.flights, q.shape[0]
     if F == 0:
         return q, q.new_zeros((B, 0, 2, 3))
-    window = problem.flight_window.to(q.dtype)
-    duration = (window[:, 1] - window[:, 0])[None, :, None]
+    ends = torch.stack((problem.lift_off, problem.touchdown), dim=1)  # (F, 2)
+    window = (
+        timing.times[:, ends]
+        if timing.warped
+        else problem.flight_window.to(q.dtype).expand(B, -1, -1)
+    )  # (B, F, 2)
+    duration = (window[..., 1] - window[..., 0])[:, :, None]
     gravity = torch.tensor(GRAVITY, dtype=q.dtype)
     samples = torch.nonzero(problem.flight_phase >= 0).flatten()
     stencil = problem.velocity_stencil.flatten()  # (6F,)
@@ -1035,11 +1154,13 @@ def _ballistic_flight(problem: Problem, q: Tensor) -> tuple[Tensor, Tensor]:
     velocity = (touchdown - lift_off) / duration - 0.5 * gravity * duration
     parabola = torch.stack((velocity, velocity + gravity * duration), dim=2)  # (B, F, 2, 3)
     weights = problem.velocity_weights.to(q.dtype)[None, :, :, :, None]
+    if timing.warped:  # the stencils differentiate in tau: d/dt = d/dtau / r
+        weights = weights / timing.rate[:, ends][..., None, None]
     gap = (weights * stance).sum(-2) - parabola
     if samples.numel() == 0:
         return q, gap
     flight = problem.flight_phase[samples]
-    tau = (problem.times[samples] - window[flight, 0]).to(q.dtype)[None, :, None]
+    tau = (timing.times[:, samples] - window[:, flight, 0])[:, :, None]
     path = lift_off[:, flight] + velocity[:, flight] * tau + 0.5 * gravity * tau * tau
     offset = com[:, stencil.numel() :] - poses[:, stencil.numel() :, :3]
     q = q.clone()

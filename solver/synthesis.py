@@ -43,11 +43,15 @@ from solver.problem import (
     Trajectory,
     build_problem,
     lower_bounds,
+    phase_bounds,
+    split_unknowns,
     stack_problems,
     structure_key,
     trajectory,
+    upper_bounds,
     with_times,
 )
+from solver.timing import nominal_times
 
 # The augmented Lagrangian's first penalty on the (objective-scaled) problem. At the
 # optimizer's default of 10 the multipliers of the lift-off constraints (reach, jump
@@ -83,10 +87,23 @@ class SynthesisResult:
     conflicts: tuple[Conflict, ...] = ()
     basis_clips: tuple[str, ...] = ()
     basis_dims: int = 0
+    durations: tuple[float, ...] = ()
 
     @property
     def converged(self) -> bool:
         return all(s.status == "converged" for s in self.stages)
+
+    @property
+    def solved_spec(self) -> JobSpec:
+        """The spec with every phase's duration as solved (an open one's chosen value, to
+        the microsecond): what the motion's contacts follow, for ``lowdim check``."""
+        if not self.durations:
+            return self.spec
+        phases = [
+            p.model_copy(update={"duration": round(d, 6)} if p.duration is None else {})
+            for p, d in zip(self.spec.phases, self.durations, strict=True)
+        ]
+        return self.spec.model_copy(update={"phases": phases})
 
 
 class StageEvaluator:
@@ -138,10 +155,14 @@ def worst_families(cons: Constraints, job: int = 0) -> dict[str, float]:
 
 
 def sample_motion(problem: Problem, x: Tensor, fps: float) -> Motion:
-    """The solved motion at ``fps``: splines and IK evaluated at the output frames."""
-    total = float(problem.times[-1])
+    """The solved motion at ``fps``: splines and IK evaluated at the output frames (at
+    the nominal times whose physical times they are, under open durations)."""
+    durations = solved_durations(problem, x)
+    total = float(durations.sum())
     count = round(total * fps) + 1
     frames = np.linspace(0.0, total, count)
+    if problem.open_phases:
+        frames = nominal_times(frames, phase_bounds(problem.spec), durations)
     # Lift-off and touchdown are sampled too: the flights' parabolas start from them.
     times, index = np.unique(
         np.concatenate((frames, problem.flight_window.flatten().numpy())), return_inverse=True
@@ -150,6 +171,12 @@ def sample_motion(problem: Problem, x: Tensor, fps: float) -> Motion:
     with torch.no_grad():
         q = trajectory(output, x[None]).q[0, torch.from_numpy(index[:count])]
     return Motion(skeleton=problem.skeleton, channels=q.numpy(), frame_time=total / (count - 1))
+
+
+def solved_durations(problem: Problem, x: Tensor) -> np.ndarray:
+    """``(P,)`` seconds of every phase under unknowns ``x (N,)``."""
+    with torch.no_grad():
+        return split_unknowns(problem, x[None]).durations[0].numpy()
 
 
 @dataclass(frozen=True)
@@ -194,6 +221,7 @@ def motion_series(problem: Problem, x: Tensor) -> MotionSeries:
     with torch.no_grad():
         motion = trajectory(problem, x[None])
         dynamics = evaluate_dynamics(problem, motion)
+        times = motion.timing.times[0]
         k = dynamics.kinematics
         com = momentum(problem.body, k).com
         split = stance_ground(problem, dynamics, motion.pitch).wrenches
@@ -210,7 +238,7 @@ def motion_series(problem: Problem, x: Tensor) -> MotionSeries:
     names = problem.skeleton.names
     joints = list(dynamics_layout(problem.body).joints)[1:]
     return MotionSeries(
-        times=problem.times.numpy(),
+        times=times.numpy(),
         com=com[0].numpy(),
         joint_torques={names[j]: torques[:, i].numpy() for i, j in enumerate(joints)},
         foot_forces=split.force[0].numpy(),
@@ -302,6 +330,7 @@ def solve_batch(
             evaluator.fun,
             x,
             lower=lower_bounds(stack),
+            upper=upper_bounds(stack),
             eq=evaluator.eq,
             ineq=evaluator.ineq,
             options=options,
@@ -393,6 +422,7 @@ def job_result(problem: Problem, x: Tensor, stages: tuple[StageReport, ...]) -> 
         series=motion_series(problem, x),
         basis_clips=tuple(problem.basis.clips),
         basis_dims=problem.basis.d,
+        durations=tuple(float(d) for d in solved_durations(problem, x)),
     )
 
 

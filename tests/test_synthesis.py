@@ -119,11 +119,6 @@ def test_problem_layout(db: MotionDatabase, spec: JobSpec) -> None:
     )
     assert problem.flights == 1
     assert bool(problem.flight.any()) and bool(problem.down.all(-1).any())
-    free = spec.model_copy(
-        update={"phases": [p.model_copy(update={"duration": None}) for p in spec.phases]}
-    )
-    with pytest.raises(ValueError, match="free durations"):
-        build_problem(db, free)
 
 
 def test_a_motion_without_a_flight_has_no_flight_samples(db: MotionDatabase) -> None:
