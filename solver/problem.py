@@ -352,18 +352,22 @@ def time_average(problem: Problem, timing: Timing | None = None) -> Tensor:
     return batched / batched.sum(-1, keepdim=True)
 
 
+def _block_bounds(problem: Problem, durations: list[float], fill: dict[str, float]) -> Tensor:
+    """``(N,)``: ``durations`` for the open phases' block, ``fill[name]`` for the others'."""
+    blocks = [
+        float_tensor(durations) if name == "durations" else torch.full((size,), fill[name])
+        for name, size in problem.sizes().items()
+    ]
+    return torch.cat(blocks).to(torch.float64)
+
+
 def lower_bounds(problem: Problem) -> Tensor:
     """``(N,)`` lower bounds of the unknowns: the pitch block's control points >= 0 (a
     B-spline lies in the hull of its control points, so the heel never goes below the
-    toe's level), -inf elsewhere."""
-    bounds = []
-    for name, size in problem.sizes().items():
-        if name == "durations":
-            phases = problem.spec.phases
-            bounds.append(float_tensor([phases[i].min_duration for i in problem.open_phases]))
-        else:
-            bounds.append(torch.full((size,), 0.0 if name == "pitch" else -math.inf))
-    return torch.cat(bounds).to(torch.float64)
+    toe's level), the open phases' ``min_duration``, -inf elsewhere."""
+    fill = {name: 0.0 if name == "pitch" else -math.inf for name in problem.sizes()}
+    phases = problem.spec.phases
+    return _block_bounds(problem, [phases[i].min_duration for i in problem.open_phases], fill)
 
 
 def upper_bounds(problem: Problem) -> Tensor | None:
@@ -371,14 +375,9 @@ def upper_bounds(problem: Problem) -> Tensor | None:
     elsewhere; None when no phase is open (no upper bound at all)."""
     if not problem.open_phases:
         return None
-    bounds = []
-    for name, size in problem.sizes().items():
-        if name == "durations":
-            phases = problem.spec.phases
-            bounds.append(float_tensor([phases[i].max_duration for i in problem.open_phases]))
-        else:
-            bounds.append(torch.full((size,), math.inf, dtype=torch.float64))
-    return torch.cat(bounds)
+    phases = problem.spec.phases
+    fill = dict.fromkeys(problem.sizes(), math.inf)
+    return _block_bounds(problem, [phases[i].max_duration for i in problem.open_phases], fill)
 
 
 # -- building a problem ---------------------------------------------------------------
