@@ -159,6 +159,7 @@ def spec_schedule(spec: JobSpec, num_frames: int, frame_time: float) -> ContactS
     """
     durations: list[float] = []
     table = np.zeros((len(spec.phases), 2), dtype=bool)
+    toes = np.zeros((len(spec.phases), 2), dtype=bool)
     for i, phase in enumerate(spec.phases):
         if phase.duration is None:
             raise ValueError(
@@ -172,6 +173,8 @@ def spec_schedule(spec: JobSpec, num_frames: int, frame_time: float) -> ContactS
         durations.append(phase.duration)
         limbs = {c.limb for c in phase.contacts}
         table[i] = ("left_foot" in limbs, "right_foot" in limbs)
+        on_toes = {c.limb for c in phase.contacts if c.part == "toe"}
+        toes[i] = ("left_foot" in on_toes, "right_foot" in on_toes)
     ends = np.cumsum(durations)
     covered = num_frames * frame_time
     if abs(ends[-1] - covered) > frame_time + BOUNDARY_TOLERANCE:
@@ -192,7 +195,8 @@ def spec_schedule(spec: JobSpec, num_frames: int, frame_time: float) -> ContactS
         if len(boundaries)
         else ()
     )
-    return ContactSchedule(down, instants)
+    on_toe = toes[phase_of_frame] if toes.any() else None
+    return ContactSchedule(down, instants, on_toe)
 
 
 PoseSource = Callable[[str], Motion]
@@ -263,7 +267,9 @@ def ground_wrenches(
     k = result.kinematics
     feet = foot_geometry(body.skeleton)
     rows = [k.joints.index(foot.joint) for foot in feet]
-    centres, _, _ = lifted_support(feet, k.rotation[:, rows], k.origin[:, rows])
+    centres, _, _ = lifted_support(
+        feet, k.rotation[:, rows], k.origin[:, rows], schedule.toe_tensor()
+    )
     com = momentum(body, k).com
     down = torch.tensor(schedule.down)
     return split_ground_wrench(

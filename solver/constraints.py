@@ -177,7 +177,8 @@ def _edge_margins(  # type: ignore[no-untyped-def]
     inside, without dividing by a force that vanishes at lift-off)."""
     out = []
     for side, (foot, row) in enumerate(zip(problem.feet, rows, strict=True)):
-        _, local = heel_lift_support(foot, pitch[..., side].to(fy.dtype))  # (B, S, 4, 3)
+        # (B, S, 4, 3)
+        _, local = heel_lift_support(foot, pitch[..., side].to(fy.dtype), problem.on_toe[:, side])
         corners = (
             k.origin[..., row, None, :]
             + (k.rotation[..., row, None, :, :] @ local[..., None])[..., 0]

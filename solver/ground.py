@@ -191,15 +191,22 @@ HEEL_LIFT_SCALE = math.radians(5.0)
 TOE_STRIP = 0.9
 
 
-def heel_lift_support(foot: FootGeometry, pitch: Tensor) -> tuple[Tensor, Tensor]:
+def heel_lift_support(
+    foot: FootGeometry, pitch: Tensor, on_toe: Tensor | None = None
+) -> tuple[Tensor, Tensor]:
     """The support centre ``(..., 3)`` and polygon ``(..., 4, 3)`` in the ankle's frame of
     a foot whose heel is lifted ``pitch (...)`` radians about the toe: the heel side moves
     toward the toe by ``TOE_STRIP tanh(pitch / HEEL_LIFT_SCALE)`` of the foot, since a
-    lifted heel bears no load. At zero pitch they are the flat foot's."""
+    lifted heel bears no load. At zero pitch they are the flat foot's. Where ``on_toe``
+    (bool, broadcast to ``pitch``) holds, the contact is the toe's alone (a spec's
+    ``part: "toe"``): the toe strip at any pitch, the limit of a high heel."""
     dtype = pitch.dtype
     heel, toe = torch.tensor(foot.heel, dtype=dtype), torch.tensor(foot.toe, dtype=dtype)
     polygon = torch.tensor(foot.polygon, dtype=dtype)  # heel-, heel+, toe+, toe- corners
-    share = (TOE_STRIP * torch.tanh(pitch / HEEL_LIFT_SCALE))[..., None]  # (..., 1)
+    share = TOE_STRIP * torch.tanh(pitch / HEEL_LIFT_SCALE)
+    if on_toe is not None:
+        share = torch.where(on_toe, torch.full_like(share, TOE_STRIP), share)
+    share = share[..., None]  # (..., 1)
     lifted_heel = heel + share * (toe - heel)
     centre = 0.5 * (lifted_heel + toe)
     toward = polygon[[3, 2]] - polygon[[0, 1]]  # each heel corner to its toe corner
@@ -220,16 +227,20 @@ def foot_pitch(feet: tuple[FootGeometry, FootGeometry], rotation: Tensor) -> Ten
 
 
 def lifted_support(
-    feet: tuple[FootGeometry, FootGeometry], rotation: Tensor, origin: Tensor
+    feet: tuple[FootGeometry, FootGeometry],
+    rotation: Tensor,
+    origin: Tensor,
+    on_toe: Tensor | None = None,
 ) -> tuple[Tensor, Tensor, Tensor]:
     """World support centres ``(..., 2, 3)``, support polygons ``(..., 2, 4, 3)`` and heel
     lifts ``(..., 2)`` of the feet with ankle rotations ``(..., 2, 3, 3)`` and origins
     ``(..., 2, 3)``: :func:`heel_lift_support` at each foot's :func:`foot_pitch`, as the
-    solver models a foot rolling onto its toes."""
+    solver models a foot rolling onto its toes (``on_toe (..., 2)``: toe contacts)."""
     pitch = foot_pitch(feet, rotation)
     centres, corners = [], []
     for side, foot in enumerate(feet):
-        centre, polygon = heel_lift_support(foot, pitch[..., side])
+        toe_only = None if on_toe is None else on_toe[..., side]
+        centre, polygon = heel_lift_support(foot, pitch[..., side], toe_only)
         R, x = rotation[..., side, :, :], origin[..., side, :]
         centres.append(x + (R @ centre[..., None])[..., 0])
         corners.append(x[..., None, :] + (R[..., None, :, :] @ polygon[..., None])[..., 0])

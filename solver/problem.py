@@ -143,8 +143,9 @@ class Problem:
     node_rates: ``(P, P)`` to the rates at the phase centres (:mod:`solver.timing`);
     quadrature: ``(S,)`` trapezoid weights (seconds) of the integrals of Equations 6-8
     on the nominal grid; d1, d2: ``(S, S)`` first and second difference matrices on
-    ``times``; down: ``(S, 2)`` bool, feet in contact per sample; flight: ``(S,)``
-    bool, no foot down; flight_phase: ``(S,)`` the flight (``0..F-1``) each flight
+    ``times``; down: ``(S, 2)`` bool, feet in contact per sample; on_toe: ``(S, 2)``
+    bool, those in contact by the toe alone (``part: "toe"``: the toe strip supports);
+    flight: ``(S,)`` bool, no foot down; flight_phase: ``(S,)`` the flight (``0..F-1``) each flight
     sample is in, -1 elsewhere; flight_window: ``(F, 2)`` seconds of lift-off and
     touchdown; lift_off, touchdown: ``(F,)`` their samples; velocity_stencil,
     velocity_weights: ``(F, 2, 3)`` the stance samples of the one-sided velocity
@@ -187,6 +188,7 @@ class Problem:
     d1: Tensor
     d2: Tensor
     down: Tensor
+    on_toe: Tensor
     flight: Tensor
     flight_phase: Tensor
     flight_window: Tensor
@@ -452,19 +454,27 @@ def flight_windows(spec: JobSpec) -> np.ndarray:
 def _check_contact(i: int, contact: ContactTarget) -> None:
     if contact.limb not in ("left_foot", "right_foot"):
         raise ValueError(f"phase {i}: hand contacts ({contact.limb}) are not solved yet")
-    if contact.part != "whole":
-        raise ValueError(f"phase {i}: only whole-foot contacts are solved yet, not {contact.part}")
+    if contact.part == "heel":
+        raise ValueError(
+            f"phase {i}: heel contacts are not solved yet (the foot cannot raise its toes); "
+            "use whole or toe"
+        )
     if contact.position is None or contact.facing_deg is None:
         raise ValueError(f"phase {i}: {contact.limb} needs a position and a facing_deg")
 
 
-def contact_layout(spec: JobSpec, times: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """At ``times (S,)``: feet down ``(S, 2)``, support-centre targets ``(S, 2, 3)`` and
-    facing ``(S, 2)`` radians. A time on a phase boundary belongs to both phases; its
-    target is the earlier phase's."""
+def contact_layout(
+    spec: JobSpec, times: np.ndarray
+) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """At ``times (S,)``: feet down ``(S, 2)``, support-centre targets ``(S, 2, 3)``,
+    facing ``(S, 2)`` radians and toe-only contacts ``(S, 2)`` (the flat foot's support
+    centre is the target there too: the IK keeps the toe where it would be). A time on
+    a phase boundary belongs to both phases; its target and part are the earlier
+    phase's."""
     bounds = phase_bounds(spec)
     S = len(times)
     down = np.zeros((S, 2), dtype=bool)
+    on_toe = np.zeros((S, 2), dtype=bool)
     targets = np.zeros((S, 2, 3))
     facing = np.zeros((S, 2))
     for i in reversed(range(len(spec.phases))):
@@ -474,9 +484,10 @@ def contact_layout(spec: JobSpec, times: np.ndarray) -> tuple[np.ndarray, np.nda
             assert contact.position is not None and contact.facing_deg is not None
             side = 0 if contact.limb == "left_foot" else 1
             down[rows, side] = True
+            on_toe[rows, side] = contact.part == "toe"
             targets[rows, side] = (contact.position[0], 0.0, contact.position[1])
             facing[rows, side] = math.radians(contact.facing_deg)
-    return down, targets, facing
+    return down, targets, facing, on_toe
 
 
 def choose_basis(db: MotionDatabase, spec: JobSpec) -> Basis:
@@ -704,7 +715,7 @@ def trapezoid_weights(times: np.ndarray) -> np.ndarray:
 def grid_fields(spec: JobSpec, times: np.ndarray, control_points: int) -> dict[str, Tensor]:
     """The :class:`Problem` fields that depend on the sample times ``(S,)``: contacts,
     flights, targets, IK blending, differences and the spline matrix."""
-    down, targets, facing = contact_layout(spec, times)
+    down, targets, facing, on_toe = contact_layout(spec, times)
     blend_index, blend_weight = blend_layout(times, down)
     targets, facing = fill_targets(targets, facing, blend_index)
     windows = flight_windows(spec)
@@ -730,6 +741,7 @@ def grid_fields(spec: JobSpec, times: np.ndarray, control_points: int) -> dict[s
         "d1": float_tensor(d1),
         "d2": float_tensor(d2),
         "down": torch.tensor(down),
+        "on_toe": torch.tensor(on_toe),
         "flight": torch.tensor(flight),
         "flight_phase": torch.tensor(flight_phase),
         "flight_window": float_tensor(windows),

@@ -62,6 +62,13 @@ class ContactSchedule:
     change_times: tuple[float, ...] | None = None
     """Seconds of each change of ``down`` between frames, in order, where known (a job
     spec's phase boundaries); None: halfway between the frames."""
+    on_toe: np.ndarray | None = None
+    """``(T, 2)`` bool: feet down on their toes alone (a spec's ``part: "toe"``), whose
+    support is the toe strip; None: none."""
+
+    def toe_tensor(self) -> torch.Tensor | None:
+        """``on_toe`` as a tensor (None where no foot is on its toes alone)."""
+        return None if self.on_toe is None else torch.tensor(self.on_toe)
 
     @staticmethod
     def from_phases(phases: list[tuple[int, int, bool, bool]], frames: int) -> ContactSchedule:
@@ -310,7 +317,9 @@ def validity_metrics(
     in_flight = flight & measured & ~torch.tensor(schedule.near_changes(guard_frames))
     feet = foot_geometry(body.skeleton)
     rows = [k.joints.index(f.joint) for f in feet]
-    centres, corners, _ = lifted_support(feet, k.rotation[:, rows], k.origin[:, rows])
+    centres, corners, _ = lifted_support(
+        feet, k.rotation[:, rows], k.origin[:, rows], schedule.toe_tensor()
+    )
     points = torch.stack(
         (
             _foot_world(feet, k.rotation, k.origin, rows, "heel"),

@@ -24,6 +24,7 @@ from service.config import get_settings
 from solver.body import BODY_LAYOUTS, build_body
 from solver.bvh import write_bvh
 from solver.check import (
+    check_motion,
     ground_wrenches,
     pose_error_deg,
     spec_schedule,
@@ -197,6 +198,25 @@ def test_b_standing_still_passes_every_threshold(
     assert report.torque.excess == 0.0
     table = runner.invoke(app, ["check", *write_case(tmp_path, motion, standing_spec(motion))])
     assert table.exit_code == 0 and "PASS" in table.output
+
+
+def test_b_a_spec_on_the_toes_measures_the_toe_strip(db: MotionDatabase) -> None:
+    """Feet down on their toes alone (``part: "toe"``): the schedule marks them and the
+    check's support moves to the toe strip, so the ground's split and the centre of
+    pressure's margin change (the strip's geometry: ``tests/test_toe_contacts.py``)."""
+    motion, _ = standing(db)
+    body = build_body(motion.skeleton, db.get("13_11").convention, 70.0)
+    flat = JobSpec.model_validate(standing_spec(motion))
+    on_toes = [{"limb": "left_foot", "part": "toe"}, {"limb": "right_foot", "part": "toe"}]
+    toes = JobSpec.model_validate(
+        standing_spec(motion, phases=[{"contacts": on_toes, "duration": motion.num_frames / FPS}])
+    )
+    schedule = spec_schedule(toes, motion.num_frames, motion.frame_time)
+    assert schedule.on_toe is not None and bool(schedule.on_toe.all())
+    assert spec_schedule(flat, motion.num_frames, motion.frame_time).on_toe is None
+    margins = [check_motion(motion, s, body, db=db).validity.cop_margin_m for s in (flat, toes)]
+    assert all(math.isfinite(m) for m in margins)
+    assert abs(margins[0] - margins[1]) > 1e-4
 
 
 def _sink(values: np.ndarray, motion: Motion) -> None:
