@@ -27,7 +27,7 @@ from torch import Tensor
 from solver.dynamics import InverseDynamicsResult, dynamics_layout, momentum
 from solver.ground import above_feet, heel_lift_support
 from solver.objective import G, StanceGround, actuated_torques, stance_ground
-from solver.problem import Problem, Trajectory, split_unknowns
+from solver.problem import Problem, Trajectory, key_pose_rows, split_unknowns
 from solver.timing import MIN_RATE
 
 SOFTMAX_SHARPNESS = 200.0  # 1/m: the soft maximum of COM height is within ~5 mm of the max
@@ -87,13 +87,14 @@ def key_pose_constraints(problem: Problem, x: Tensor) -> tuple[Tensor, list[str]
     P = problem.key_spline.shape[0]
     if P == 0:
         return x.new_zeros((x.shape[0], 0)), []
-    at_keys = problem.key_spline.to(x.dtype) @ u.coefficients  # (B, P, d)
+    spline_rows = key_pose_rows(problem, u.durations)  # (B, P, K)
+    at_keys = spline_rows @ u.coefficients  # (B, P, d)
     index = torch.tensor(problem.basis.channel_index)
     B_ = torch.tensor(problem.basis.B, dtype=x.dtype)
     wanted = (problem.key_poses[:, :, index].to(x.dtype) - u.mean[:, None]) @ B_
     rows, names = (at_keys - wanted).flatten(1), ["key_pose"] * (P * problem.d)
     if problem.separate_heading:  # the root's heading at each key time, radians
-        heading = u.heading @ problem.key_spline.to(x.dtype).T - problem.headings[:, 2:]
+        heading = (spline_rows @ u.heading[..., None])[..., 0] - problem.headings[:, 2:]
         rows, names = torch.cat((rows, heading), -1), names + ["key_pose"] * P
     return rows, names
 
@@ -237,11 +238,17 @@ def reach_constraints(motion: Trajectory) -> tuple[Tensor, list[str]]:
 
 def clock_rate_constraints(problem: Problem, motion: Trajectory) -> tuple[Tensor, list[str]]:
     """With open phase durations, the warp's clock rates at the phase centres stay at
-    least :data:`~solver.timing.MIN_RATE` (time runs forward; :mod:`solver.timing`)."""
+    least :data:`~solver.timing.MIN_RATE` (time runs forward; :mod:`solver.timing`),
+    and every key pose's time falls within the motion (seconds)."""
     if not problem.open_phases:
         return motion.durations[:, :0], []
     rates = motion.durations @ problem.node_rates.to(motion.durations.dtype).T  # (B, P)
-    return MIN_RATE - rates, ["clock_rate"] * rates.shape[1]
+    keys = torch.tensor([k.time for k in problem.spec.key_poses], dtype=rates.dtype)
+    late = keys[None, :] - motion.durations.sum(-1, keepdim=True)  # (B, P_keys)
+    return (
+        torch.cat((MIN_RATE - rates, late), -1),
+        ["clock_rate"] * rates.shape[1] + ["key_time"] * late.shape[1],
+    )
 
 
 def knee_constraints(motion: Trajectory) -> tuple[Tensor, list[str]]:

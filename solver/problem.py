@@ -99,6 +99,7 @@ from solver.skeleton import Skeleton
 from solver.spline import UniformBSpline
 from solver.timing import (
     Timing,
+    key_rows,
     nominal_timing,
     warp_matrices,
     warped_timing,
@@ -336,6 +337,20 @@ def phase_timing(problem: Problem, open_durations: Tensor) -> tuple[Tensor, Timi
         return durations, nominal_timing(problem.times.to(open_durations.dtype), B)
     durations = durations.index_copy(1, torch.tensor(problem.open_phases), open_durations)
     return durations, warped_timing(problem.clock, problem.rate, problem.rate_slope, durations)
+
+
+def key_pose_rows(problem: Problem, durations: Tensor) -> Tensor:
+    """``(B, P, K)`` the spline's rows at the key poses' times under the phases'
+    ``durations (B, phases)``: fixed ones without open phases, else moving with the
+    warp (:func:`solver.timing.key_rows`)."""
+    B = durations.shape[0]
+    fixed = problem.key_spline.to(durations.dtype)
+    if not problem.open_phases or fixed.shape[0] == 0:
+        return fixed.expand(B, -1, -1)
+    spline = UniformBSpline(problem.control_points, 0.0, float(problem.times[-1]))
+    times = np.array([k.time for k in problem.spec.key_poses], dtype=np.float64)
+    rows, _ = key_rows(spline, phase_bounds(problem.spec), times, durations)
+    return rows
 
 
 def sample_weights(problem: Problem, timing: Timing) -> Tensor:
@@ -951,13 +966,9 @@ def pose_headings(
 def _key_pose_fields(
     spec: JobSpec, skeleton: Skeleton, poses: PoseSource, spline: UniformBSpline
 ) -> dict[str, Tensor]:
-    """``key_poses (1, P, C)`` and ``key_spline (P, K)`` of the spec's key poses."""
-    if spec.key_poses and open_phases(spec):
-        raise ValueError(
-            "key_poses with open phase durations are not solved yet: a key pose's time "
-            "would move with the durations; give every phase a duration"
-        )
-    total = float(spline.t1)
+    """``key_poses (1, P, C)`` and ``key_spline (P, K)`` of the spec's key poses (at the
+    nominal durations; :func:`key_pose_rows` moves them with open ones)."""
+    total = sum(p.max_duration if p.duration is None else p.duration for p in spec.phases)
     channels = [
         resolve_pose(key, skeleton, poses, f"key_poses[{k}]")
         for k, key in enumerate(spec.key_poses)
@@ -967,7 +978,7 @@ def _key_pose_fields(
             raise ValueError(
                 f"key_poses[{k}] at {key.time} s is after the motion's end ({total:g} s)"
             )
-    times = np.array([min(key.time, total) for key in spec.key_poses], dtype=np.float64)
+    times = np.array([min(key.time, spline.t1) for key in spec.key_poses], dtype=np.float64)
     rows = spline.basis(times, 0) if len(times) else np.zeros((0, spline.K))
     values = np.stack(channels) if channels else np.zeros((0, skeleton.num_channels))
     return {"key_poses": float_tensor(values)[None], "key_spline": float_tensor(rows)}

@@ -27,6 +27,8 @@ import numpy as np
 import torch
 from torch import Tensor
 
+from solver.spline import UniformBSpline
+
 # The smallest clock rate allowed at a phase centre: a phase may at most shrink its
 # sampling interval by this factor relative to the rest (rates stay positive).
 MIN_RATE = 0.25
@@ -151,3 +153,37 @@ def nominal_times(physical: np.ndarray, bounds: np.ndarray, durations: np.ndarra
     clock = warp_matrices(bounds, grid).clock @ durations
     tau: np.ndarray = np.interp(physical, clock, grid)
     return tau
+
+
+def key_rows(
+    spline: UniformBSpline, bounds: np.ndarray, key_times: np.ndarray, durations: Tensor
+) -> tuple[Tensor, Tensor]:
+    """The spline's evaluation rows ``(B, P, K)`` at the nominal times of physical
+    ``key_times (P,)`` under ``durations (B, P_phases)``, and those nominal times
+    ``(B, P)``, both differentiable in the durations.
+
+    The nominal time ``tau*`` solves ``clock(tau*) @ d = t`` (found numerically); the
+    rows are ``N(tau*) + N'(tau*) (tau - tau*)`` with ``tau`` one Newton step from
+    ``tau*``, ``tau* - (clock(tau*) @ d - t) / r(tau*)``: equal to ``tau*`` in value, its
+    derivative the implicit function's ``-clock(tau*) / r(tau*)``, so the rows are exact
+    to first order (all the optimizer uses)."""
+    dtype = durations.dtype
+    B, P = durations.shape[0], len(key_times)
+    rows, taus = [], []
+    for b in range(B):
+        d = durations[b].detach().numpy()
+        star = np.clip(nominal_times(key_times, bounds, d), 0.0, bounds[-1])
+        warp = warp_matrices(bounds, star)
+        clock = torch.tensor(warp.clock, dtype=dtype)  # (P, phases)
+        rate = torch.tensor(warp.rate, dtype=dtype) @ durations[b]  # (P,)
+        times = torch.tensor(key_times, dtype=dtype)
+        tau_star = torch.tensor(star, dtype=dtype)
+        tau = tau_star - (clock @ durations[b] - times) / rate
+        step = (tau - tau.detach())[:, None]
+        value = torch.tensor(spline.basis(star, 0), dtype=dtype)
+        slope = torch.tensor(spline.basis(star, 1), dtype=dtype)
+        rows.append(value + slope * step)
+        taus.append(tau)
+    if B == 0 or P == 0:
+        return durations.new_zeros((B, P, spline.K)), durations.new_zeros((B, P))
+    return torch.stack(rows), torch.stack(taus)

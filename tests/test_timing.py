@@ -15,11 +15,14 @@ from solver.dynamics import GRAVITY, center_of_mass
 from solver.problem import (
     build_problem,
     difference_matrices,
+    key_pose_rows,
     lower_bounds,
+    phase_bounds,
     split_unknowns,
     trajectory,
     upper_bounds,
 )
+from solver.spline import UniformBSpline
 from solver.synthesis import StageEvaluator, synthesize
 from solver.timing import nominal_times, warp_matrices, warped_timing
 from tests.specs import sketch_13_11
@@ -181,12 +184,77 @@ def test_a_longer_flight_is_ballistic_over_its_own_duration(
     assert float(touchdown - lift_off) == pytest.approx(float(x[0, -1]), abs=1e-12)
 
 
-def test_open_durations_with_key_poses_are_refused(db: MotionDatabase, spec: JobSpec) -> None:
-    keyed = with_open_flight(spec, 0.8, 1.2).model_copy(
-        update={"key_poses": [KeyPose(time=0.5, clip="13_11", frame=30)]}
+def with_keys(spec: JobSpec) -> JobSpec:
+    """``spec`` with two key poses of 13_11: in the first stance and in the flight."""
+    keys = [KeyPose(time=0.3, clip="13_11", frame=30), KeyPose(time=1.02, clip="13_11", frame=95)]
+    return spec.model_copy(update={"key_poses": keys})
+
+
+def test_key_poses_move_with_the_open_durations(db: MotionDatabase, spec: JobSpec) -> None:
+    """A key pose keeps its physical time: at the nominal durations its rows are the
+    fixed problem's; under others they are the spline's basis at the nominal time the
+    warp maps to it (found here by bisection), and their gradient is the implicit
+    function's (central differences)."""
+    fixed = build_problem(db, with_keys(spec))
+    problem = build_problem(db, with_keys(with_open_flight(spec, 0.8, 1.2)))
+    x = problem.initial.clone()
+    with torch.no_grad():
+        durations = split_unknowns(problem, x).durations
+        rows = key_pose_rows(problem, durations)
+    torch.testing.assert_close(rows[0], fixed.key_spline, rtol=0, atol=1e-12)
+    x[0, -1] *= 1.15
+    with torch.no_grad():
+        durations = split_unknowns(problem, x).durations
+        rows = key_pose_rows(problem, durations)
+    bounds = phase_bounds(problem.spec)
+    spline = UniformBSpline(problem.control_points, 0.0, float(bounds[-1]))
+    d = durations[0].numpy()
+    for k, key in enumerate(problem.spec.key_poses):
+        low, high = 0.0, float(bounds[-1])
+        for _ in range(80):
+            mid = 0.5 * (low + high)
+            if float(warp_matrices(bounds, np.array([mid])).clock[0] @ d) < key.time:
+                low = mid
+            else:
+                high = mid
+        expected = spline.basis(np.array([0.5 * (low + high)]))[0]
+        np.testing.assert_allclose(rows[0, k].numpy(), expected, atol=1e-9)
+    assert float((rows[0, 1] - fixed.key_spline[1]).abs().max()) > 1e-3  # it moved
+
+    def key_rows_sum(values: torch.Tensor) -> torch.Tensor:
+        rows = key_pose_rows(problem, split_unknowns(problem, values).durations)
+        return (rows * torch.arange(1.0, 1.0 + rows.shape[-1], dtype=values.dtype)).sum()
+
+    y = x.clone().requires_grad_(True)
+    (grad,) = torch.autograd.grad(key_rows_sum(y), y)
+    h = 1e-6
+    step = torch.zeros_like(x)
+    step[0, -1] = h
+    with torch.no_grad():
+        central = (key_rows_sum(x + step) - key_rows_sum(x - step)) / (2 * h)
+    assert float(grad[0, -1]) == pytest.approx(float(central), rel=1e-5)
+
+
+def test_a_key_pose_past_the_motions_end_is_a_violated_constraint(
+    db: MotionDatabase, spec: JobSpec
+) -> None:
+    problem = build_problem(db, with_keys(with_open_flight(spec, 0.5, 1.4)))
+    x = problem.initial.clone()
+    x[0, -1] = float(lower_bounds(problem)[-1])
+    late = problem.spec.model_copy(
+        update={
+            "key_poses": [
+                KeyPose(
+                    time=sum(p.duration or 0.0 for p in spec.phases) - 0.01, clip="13_11", frame=95
+                )
+            ]
+        }
     )
-    with pytest.raises(ValueError, match="key_poses with open phase durations"):
-        build_problem(db, keyed)
+    shorter = build_problem(db, late)
+    with torch.no_grad():
+        cons = StageEvaluator(shorter, 1).evaluate(x)[3]
+    key_time = torch.tensor([f == "key_time" for f in cons.ineq_families])
+    assert int(key_time.sum()) == 1 and float(cons.ineq[0, key_time].max()) > 0
 
 
 def test_a_solve_chooses_a_duration_and_the_motion_follows_it(
