@@ -31,7 +31,13 @@ from schemas.spec import JobSpec, PoseRef
 from solver.body import Body
 from solver.database import ClipNotFoundError, MotionDatabase, find_convention
 from solver.dynamics import InverseDynamicsResult, momentum
-from solver.ground import FootWrenches, foot_geometry, lifted_support, split_ground_wrench
+from solver.ground import (
+    PART_CODES,
+    FootWrenches,
+    foot_geometry,
+    lifted_support,
+    split_ground_wrench,
+)
 from solver.limits import JointRole, TorqueLimits, torque_limits
 from solver.motion import Motion
 from solver.pca import channel_name, nearest_branch, select_channels
@@ -159,7 +165,7 @@ def spec_schedule(spec: JobSpec, num_frames: int, frame_time: float) -> ContactS
     """
     durations: list[float] = []
     table = np.zeros((len(spec.phases), 2), dtype=bool)
-    toes = np.zeros((len(spec.phases), 2), dtype=bool)
+    parts = np.zeros((len(spec.phases), 2), dtype=np.int64)
     for i, phase in enumerate(spec.phases):
         if phase.duration is None:
             raise ValueError(
@@ -173,8 +179,8 @@ def spec_schedule(spec: JobSpec, num_frames: int, frame_time: float) -> ContactS
         durations.append(phase.duration)
         limbs = {c.limb for c in phase.contacts}
         table[i] = ("left_foot" in limbs, "right_foot" in limbs)
-        on_toes = {c.limb for c in phase.contacts if c.part == "toe"}
-        toes[i] = ("left_foot" in on_toes, "right_foot" in on_toes)
+        for c in phase.contacts:
+            parts[i, 0 if c.limb == "left_foot" else 1] = PART_CODES[c.part]
     ends = np.cumsum(durations)
     covered = num_frames * frame_time
     if abs(ends[-1] - covered) > frame_time + BOUNDARY_TOLERANCE:
@@ -195,8 +201,7 @@ def spec_schedule(spec: JobSpec, num_frames: int, frame_time: float) -> ContactS
         if len(boundaries)
         else ()
     )
-    on_toe = toes[phase_of_frame] if toes.any() else None
-    return ContactSchedule(down, instants, on_toe)
+    return ContactSchedule(down, instants, parts[phase_of_frame] if parts.any() else None)
 
 
 PoseSource = Callable[[str], Motion]
@@ -268,7 +273,7 @@ def ground_wrenches(
     feet = foot_geometry(body.skeleton)
     rows = [k.joints.index(foot.joint) for foot in feet]
     centres, _, _ = lifted_support(
-        feet, k.rotation[:, rows], k.origin[:, rows], schedule.toe_tensor()
+        feet, k.rotation[:, rows], k.origin[:, rows], schedule.parts_tensor()
     )
     com = momentum(body, k).com
     down = torch.tensor(schedule.down)

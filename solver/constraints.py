@@ -25,9 +25,15 @@ import torch
 from torch import Tensor
 
 from solver.dynamics import InverseDynamicsResult, dynamics_layout, momentum
-from solver.ground import above_feet, heel_lift_support
+from solver.ground import HEEL, above_feet, heel_lift_support
 from solver.objective import G, StanceGround, actuated_torques, stance_ground
-from solver.problem import Problem, Trajectory, key_pose_rows, split_unknowns
+from solver.problem import (
+    Problem,
+    Trajectory,
+    heel_contact_feet,
+    key_pose_rows,
+    split_unknowns,
+)
 from solver.timing import MIN_RATE
 
 SOFTMAX_SHARPNESS = 200.0  # 1/m: the soft maximum of COM height is within ~5 mm of the max
@@ -179,7 +185,9 @@ def _edge_margins(  # type: ignore[no-untyped-def]
     out = []
     for side, (foot, row) in enumerate(zip(problem.feet, rows, strict=True)):
         # (B, S, 4, 3)
-        _, local = heel_lift_support(foot, pitch[..., side].to(fy.dtype), problem.on_toe[:, side])
+        _, local = heel_lift_support(
+            foot, pitch[..., side].to(fy.dtype), problem.contact_part[:, side]
+        )
         corners = (
             k.origin[..., row, None, :]
             + (k.rotation[..., row, None, :, :] @ local[..., None])[..., 0]
@@ -251,6 +259,22 @@ def clock_rate_constraints(problem: Problem, motion: Trajectory) -> tuple[Tensor
     )
 
 
+def pitch_sign_constraints(problem: Problem, motion: Trajectory) -> tuple[Tensor, list[str]]:
+    """For a foot with heel contacts (its pitch has no bound, :func:`lower_bounds`): at
+    its stance samples the heel is not below the toe (pitch >= 0) in whole and toe
+    contacts, and the toes are not below the heel (pitch <= 0) in heel contacts."""
+    rows = []
+    for side, heel_contacts in enumerate(heel_contact_feet(problem)):
+        if not heel_contacts:
+            continue
+        down = problem.down[:, side]
+        on_heel = (problem.contact_part[:, side] == HEEL)[down]
+        pitch = motion.pitch[:, down, side]
+        rows.append(torch.where(on_heel, pitch, -pitch))
+    values = torch.cat(rows, -1) if rows else motion.pitch[:, :0, 0]
+    return values, ["pitch_sign"] * values.shape[1]
+
+
 def knee_constraints(motion: Trajectory) -> tuple[Tensor, list[str]]:
     """Joint-angle limit of the stance knees (radians beyond the limit <= 0)."""
     flat = motion.knee_excess.flatten(1)
@@ -283,6 +307,7 @@ def constraints(
         knee_constraints(motion),
         clearance_constraints(problem, dynamics),
         clock_rate_constraints(problem, motion),
+        pitch_sign_constraints(problem, motion),
     ]
     early_ground = problem.spec.solver.stage1_ground_forces
     if stage == 2 or early_ground:

@@ -191,27 +191,39 @@ HEEL_LIFT_SCALE = math.radians(5.0)
 TOE_STRIP = 0.9
 
 
+# Which part of a foot in contact bears the load (a spec's ``part``), as codes in tensors.
+WHOLE, TOE, HEEL = 0, 1, 2
+PART_CODES = {"whole": WHOLE, "toe": TOE, "heel": HEEL}
+
+
 def heel_lift_support(
-    foot: FootGeometry, pitch: Tensor, on_toe: Tensor | None = None
+    foot: FootGeometry, pitch: Tensor, part: Tensor | None = None
 ) -> tuple[Tensor, Tensor]:
     """The support centre ``(..., 3)`` and polygon ``(..., 4, 3)`` in the ankle's frame of
     a foot whose heel is lifted ``pitch (...)`` radians about the toe: the heel side moves
     toward the toe by ``TOE_STRIP tanh(pitch / HEEL_LIFT_SCALE)`` of the foot, since a
-    lifted heel bears no load. At zero pitch they are the flat foot's. Where ``on_toe``
-    (bool, broadcast to ``pitch``) holds, the contact is the toe's alone (a spec's
-    ``part: "toe"``): the toe strip at any pitch, the limit of a high heel."""
+    lifted heel bears no load. At zero pitch they are the flat foot's. ``part`` (codes
+    :data:`PART_CODES`, broadcast to ``pitch``): where :data:`TOE` the contact is the
+    toe's alone, the toe strip at any pitch (the limit of a high heel); where
+    :data:`HEEL` the heel's alone, the heel strip (the toes raised about the heel:
+    negative pitch, which otherwise counts as flat)."""
     dtype = pitch.dtype
     heel, toe = torch.tensor(foot.heel, dtype=dtype), torch.tensor(foot.toe, dtype=dtype)
     polygon = torch.tensor(foot.polygon, dtype=dtype)  # heel-, heel+, toe+, toe- corners
-    share = TOE_STRIP * torch.tanh(pitch / HEEL_LIFT_SCALE)
-    if on_toe is not None:
-        share = torch.where(on_toe, torch.full_like(share, TOE_STRIP), share)
-    share = share[..., None]  # (..., 1)
+    share = TOE_STRIP * torch.tanh(pitch.clamp_min(0.0) / HEEL_LIFT_SCALE)
+    toe_share = torch.zeros_like(share)
+    if part is not None:
+        share = torch.where(part == TOE, torch.full_like(share, TOE_STRIP), share)
+        share = torch.where(part == HEEL, torch.zeros_like(share), share)
+        toe_share = torch.where(part == HEEL, torch.full_like(share, TOE_STRIP), toe_share)
+    share, toe_share = share[..., None], toe_share[..., None]  # (..., 1)
     lifted_heel = heel + share * (toe - heel)
-    centre = 0.5 * (lifted_heel + toe)
+    lowered_toe = toe + toe_share * (heel - toe)
+    centre = 0.5 * (lifted_heel + lowered_toe)
     toward = polygon[[3, 2]] - polygon[[0, 1]]  # each heel corner to its toe corner
     heel_side = polygon[[0, 1]] + share[..., None] * toward
-    corners = torch.cat((heel_side, polygon[[2, 3]].expand(*pitch.shape, 2, 3)), dim=-2)
+    toe_side = polygon[[2, 3]] - toe_share[..., None] * toward[[1, 0]]
+    corners = torch.cat((heel_side, toe_side), dim=-2)
     return centre, corners
 
 
@@ -230,17 +242,18 @@ def lifted_support(
     feet: tuple[FootGeometry, FootGeometry],
     rotation: Tensor,
     origin: Tensor,
-    on_toe: Tensor | None = None,
+    part: Tensor | None = None,
 ) -> tuple[Tensor, Tensor, Tensor]:
     """World support centres ``(..., 2, 3)``, support polygons ``(..., 2, 4, 3)`` and heel
     lifts ``(..., 2)`` of the feet with ankle rotations ``(..., 2, 3, 3)`` and origins
     ``(..., 2, 3)``: :func:`heel_lift_support` at each foot's :func:`foot_pitch`, as the
-    solver models a foot rolling onto its toes (``on_toe (..., 2)``: toe contacts)."""
+    solver models a foot rolling onto its toes (``part (..., 2)``: the contacts' parts,
+    :data:`PART_CODES`)."""
     pitch = foot_pitch(feet, rotation)
     centres, corners = [], []
     for side, foot in enumerate(feet):
-        toe_only = None if on_toe is None else on_toe[..., side]
-        centre, polygon = heel_lift_support(foot, pitch[..., side], toe_only)
+        foot_part = None if part is None else part[..., side]
+        centre, polygon = heel_lift_support(foot, pitch[..., side], foot_part)
         R, x = rotation[..., side, :, :], origin[..., side, :]
         centres.append(x + (R @ centre[..., None])[..., 0])
         corners.append(x[..., None, :] + (R[..., None, :, :] @ polygon[..., None])[..., 0])

@@ -75,7 +75,7 @@ def stance_ground(
     centres = []
     for side, foot in enumerate(problem.feet):
         row = k.joints.index(foot.joint)
-        local, _ = heel_lift_support(foot, pitch[..., side], problem.on_toe[:, side])
+        local, _ = heel_lift_support(foot, pitch[..., side], problem.contact_part[:, side])
         centres.append(
             k.origin[..., row, :] + (k.rotation[..., row, :, :] @ local[..., None])[..., 0]
         )

@@ -59,6 +59,7 @@ from __future__ import annotations
 import hashlib
 import json
 import math
+from collections.abc import Mapping
 from dataclasses import dataclass, replace
 
 import numpy as np
@@ -71,7 +72,7 @@ from solver.check import PoseSource, database_poses, resolve_pose
 from solver.database import MotionDatabase
 from solver.differences import TIME_EPS, difference_weights
 from solver.dynamics import GRAVITY, RelativeMotion, center_of_mass, dynamics_layout
-from solver.ground import FootGeometry, foot_geometry, foot_pitch
+from solver.ground import HEEL, PART_CODES, FootGeometry, foot_geometry, foot_pitch
 from solver.ik import (
     LegChain,
     ReachLimit,
@@ -144,8 +145,8 @@ class Problem:
     node_rates: ``(P, P)`` to the rates at the phase centres (:mod:`solver.timing`);
     quadrature: ``(S,)`` trapezoid weights (seconds) of the integrals of Equations 6-8
     on the nominal grid; d1, d2: ``(S, S)`` first and second difference matrices on
-    ``times``; down: ``(S, 2)`` bool, feet in contact per sample; on_toe: ``(S, 2)``
-    bool, those in contact by the toe alone (``part: "toe"``: the toe strip supports);
+    ``times``; down: ``(S, 2)`` bool, feet in contact per sample; contact_part: ``(S, 2)``
+    the part of each foot down (:data:`solver.ground.PART_CODES`: whole, toe or heel);
     flight: ``(S,)`` bool, no foot down; flight_phase: ``(S,)`` the flight (``0..F-1``) each flight
     sample is in, -1 elsewhere; flight_window: ``(F, 2)`` seconds of lift-off and
     touchdown; lift_off, touchdown: ``(F,)`` their samples; velocity_stencil,
@@ -189,7 +190,7 @@ class Problem:
     d1: Tensor
     d2: Tensor
     down: Tensor
-    on_toe: Tensor
+    contact_part: Tensor
     flight: Tensor
     flight_phase: Tensor
     flight_window: Tensor
@@ -369,20 +370,38 @@ def time_average(problem: Problem, timing: Timing | None = None) -> Tensor:
     return batched / batched.sum(-1, keepdim=True)
 
 
-def _block_bounds(problem: Problem, durations: list[float], fill: dict[str, float]) -> Tensor:
-    """``(N,)``: ``durations`` for the open phases' block, ``fill[name]`` for the others'."""
-    blocks = [
-        float_tensor(durations) if name == "durations" else torch.full((size,), fill[name])
-        for name, size in problem.sizes().items()
-    ]
+def _block_bounds(
+    problem: Problem, durations: list[float], fill: Mapping[str, float | Tensor]
+) -> Tensor:
+    """``(N,)``: ``durations`` for the open phases' block, ``fill[name]`` for the others'
+    (a number for every entry, or the block's own values)."""
+    blocks = []
+    for name, size in problem.sizes().items():
+        value = fill.get(name)
+        if name == "durations":
+            blocks.append(float_tensor(durations))
+        elif isinstance(value, Tensor):
+            blocks.append(value.to(torch.float64))
+        else:
+            blocks.append(torch.full((size,), float(value if value is not None else 0.0)))
     return torch.cat(blocks).to(torch.float64)
+
+
+def heel_contact_feet(problem: Problem) -> tuple[bool, bool]:
+    """Whether each foot (left, right) has a heel contact somewhere in the motion."""
+    on_heel = (problem.contact_part == HEEL).any(0)
+    return bool(on_heel[0]), bool(on_heel[1])
 
 
 def lower_bounds(problem: Problem) -> Tensor:
     """``(N,)`` lower bounds of the unknowns: the pitch block's control points >= 0 (a
     B-spline lies in the hull of its control points, so the heel never goes below the
-    toe's level), the open phases' ``min_duration``, -inf elsewhere."""
-    fill = {name: 0.0 if name == "pitch" else -math.inf for name in problem.sizes()}
+    toe's level) for a foot without heel contacts (with them the sign is a constraint
+    per sample, :func:`solver.constraints.pitch_sign_constraints`), the open phases'
+    ``min_duration``, -inf elsewhere."""
+    fill: dict[str, float | Tensor] = dict.fromkeys(problem.sizes(), -math.inf)
+    floors = [-math.inf if heel else 0.0 for heel in heel_contact_feet(problem)]
+    fill["pitch"] = torch.tensor(floors, dtype=torch.float64).repeat(problem.control_points)
     phases = problem.spec.phases
     return _block_bounds(problem, [phases[i].min_duration for i in problem.open_phases], fill)
 
@@ -469,11 +488,6 @@ def flight_windows(spec: JobSpec) -> np.ndarray:
 def _check_contact(i: int, contact: ContactTarget) -> None:
     if contact.limb not in ("left_foot", "right_foot"):
         raise ValueError(f"phase {i}: hand contacts ({contact.limb}) are not solved yet")
-    if contact.part == "heel":
-        raise ValueError(
-            f"phase {i}: heel contacts are not solved yet (the foot cannot raise its toes); "
-            "use whole or toe"
-        )
     if contact.position is None or contact.facing_deg is None:
         raise ValueError(f"phase {i}: {contact.limb} needs a position and a facing_deg")
 
@@ -482,14 +496,15 @@ def contact_layout(
     spec: JobSpec, times: np.ndarray
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
     """At ``times (S,)``: feet down ``(S, 2)``, support-centre targets ``(S, 2, 3)``,
-    facing ``(S, 2)`` radians and toe-only contacts ``(S, 2)`` (the flat foot's support
-    centre is the target there too: the IK keeps the toe where it would be). A time on
-    a phase boundary belongs to both phases; its target and part are the earlier
-    phase's."""
+    facing ``(S, 2)`` radians and the contacts' parts ``(S, 2)``
+    (:data:`solver.ground.PART_CODES`; the flat foot's support centre is the target for
+    every part: the IK keeps the toe, or for a heel contact the heel, where the flat
+    foot's would be). A time on a phase boundary belongs to both phases; its target and
+    part are the earlier phase's."""
     bounds = phase_bounds(spec)
     S = len(times)
     down = np.zeros((S, 2), dtype=bool)
-    on_toe = np.zeros((S, 2), dtype=bool)
+    part = np.zeros((S, 2), dtype=np.int64)
     targets = np.zeros((S, 2, 3))
     facing = np.zeros((S, 2))
     for i in reversed(range(len(spec.phases))):
@@ -499,10 +514,10 @@ def contact_layout(
             assert contact.position is not None and contact.facing_deg is not None
             side = 0 if contact.limb == "left_foot" else 1
             down[rows, side] = True
-            on_toe[rows, side] = contact.part == "toe"
+            part[rows, side] = PART_CODES[contact.part]
             targets[rows, side] = (contact.position[0], 0.0, contact.position[1])
             facing[rows, side] = math.radians(contact.facing_deg)
-    return down, targets, facing, on_toe
+    return down, targets, facing, part
 
 
 def choose_basis(db: MotionDatabase, spec: JobSpec) -> Basis:
@@ -730,7 +745,7 @@ def trapezoid_weights(times: np.ndarray) -> np.ndarray:
 def grid_fields(spec: JobSpec, times: np.ndarray, control_points: int) -> dict[str, Tensor]:
     """The :class:`Problem` fields that depend on the sample times ``(S,)``: contacts,
     flights, targets, IK blending, differences and the spline matrix."""
-    down, targets, facing, on_toe = contact_layout(spec, times)
+    down, targets, facing, part = contact_layout(spec, times)
     blend_index, blend_weight = blend_layout(times, down)
     targets, facing = fill_targets(targets, facing, blend_index)
     windows = flight_windows(spec)
@@ -756,7 +771,7 @@ def grid_fields(spec: JobSpec, times: np.ndarray, control_points: int) -> dict[s
         "d1": float_tensor(d1),
         "d2": float_tensor(d2),
         "down": torch.tensor(down),
-        "on_toe": torch.tensor(on_toe),
+        "contact_part": torch.tensor(part),
         "flight": torch.tensor(flight),
         "flight_phase": torch.tensor(flight_phase),
         "flight_window": float_tensor(windows),
@@ -1238,7 +1253,9 @@ def foot_frames(
     facing its way, with its heel lifted ``pitch (B, S)`` radians about the toe: world
     ankle position ``(B, S, 3)`` and rotation ``(B, S, 3, 3)``. At zero pitch the support
     centre is on the target; lifting the heel keeps the toe where it was (a foot rolls
-    onto its toes before lift-off, which lengthens the leg by up to its length)."""
+    onto its toes before lift-off, which lengthens the leg by up to its length). In a
+    heel contact the heel stays where the flat foot's was and a negative pitch raises
+    the toes about it (a heel strike)."""
     foot = problem.feet[side]
     R_yaw = axis_rotation("Y", problem.facing[..., side]).to(dtype)  # (B', S, 3, 3)
     heel, toe = (torch.tensor(v, dtype=dtype) for v in (foot.heel, foot.toe))
@@ -1248,9 +1265,14 @@ def foot_frames(
     lateral = lateral / lateral.norm()
     R_lift = rodrigues(lateral.expand(*pitch.shape, 3), pitch)  # (B, S, 3, 3)
     R_foot = R_yaw @ R_lift
-    toe_world = problem.targets[..., side, :] + (R_yaw @ (toe - centre)[:, None])[..., 0]
-    ankle = toe_world - (R_foot @ toe[:, None])[..., 0]
-    return ankle, R_foot
+    on_heel = problem.contact_part[:, side] == HEEL  # (S,)
+    if not bool(on_heel.any()):
+        toe_world = problem.targets[..., side, :] + (R_yaw @ (toe - centre)[:, None])[..., 0]
+        return toe_world - (R_foot @ toe[:, None])[..., 0], R_foot
+    # A heel contact turns the foot about its heel (negative pitch: the toes rise).
+    pivot = torch.where(on_heel[:, None], heel, toe)[..., None]  # (S, 3, 1)
+    pivot_world = problem.targets[..., side, :] + (R_yaw @ (pivot - centre[:, None]))[..., 0]
+    return pivot_world - (R_foot @ pivot)[..., 0], R_foot
 
 
 def _legs_by_ik(

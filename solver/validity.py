@@ -62,13 +62,13 @@ class ContactSchedule:
     change_times: tuple[float, ...] | None = None
     """Seconds of each change of ``down`` between frames, in order, where known (a job
     spec's phase boundaries); None: halfway between the frames."""
-    on_toe: np.ndarray | None = None
-    """``(T, 2)`` bool: feet down on their toes alone (a spec's ``part: "toe"``), whose
-    support is the toe strip; None: none."""
+    parts: np.ndarray | None = None
+    """``(T, 2)`` the part of each foot down (:data:`solver.ground.PART_CODES`: a spec's
+    toe or heel contacts are supported by that strip alone); None: whole feet."""
 
-    def toe_tensor(self) -> torch.Tensor | None:
-        """``on_toe`` as a tensor (None where no foot is on its toes alone)."""
-        return None if self.on_toe is None else torch.tensor(self.on_toe)
+    def parts_tensor(self) -> torch.Tensor | None:
+        """``parts`` as a tensor (None: whole feet)."""
+        return None if self.parts is None else torch.tensor(self.parts)
 
     @staticmethod
     def from_phases(phases: list[tuple[int, int, bool, bool]], frames: int) -> ContactSchedule:
@@ -318,7 +318,7 @@ def validity_metrics(
     feet = foot_geometry(body.skeleton)
     rows = [k.joints.index(f.joint) for f in feet]
     centres, corners, _ = lifted_support(
-        feet, k.rotation[:, rows], k.origin[:, rows], schedule.toe_tensor()
+        feet, k.rotation[:, rows], k.origin[:, rows], schedule.parts_tensor()
     )
     points = torch.stack(
         (

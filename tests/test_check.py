@@ -32,7 +32,7 @@ from solver.check import (
 )
 from solver.database import MotionDatabase
 from solver.dynamics import GRAVITY, ExternalForces, dynamics_layout, inverse_dynamics
-from solver.ground import foot_geometry
+from solver.ground import TOE, foot_geometry
 from solver.kinematics import forward_kinematics
 from solver.limits import JOINT_ROLES, MAX_TORQUE, torque_limits
 from solver.motion import Motion
@@ -212,8 +212,8 @@ def test_b_a_spec_on_the_toes_measures_the_toe_strip(db: MotionDatabase) -> None
         standing_spec(motion, phases=[{"contacts": on_toes, "duration": motion.num_frames / FPS}])
     )
     schedule = spec_schedule(toes, motion.num_frames, motion.frame_time)
-    assert schedule.on_toe is not None and bool(schedule.on_toe.all())
-    assert spec_schedule(flat, motion.num_frames, motion.frame_time).on_toe is None
+    assert schedule.parts is not None and bool((schedule.parts == TOE).all())
+    assert spec_schedule(flat, motion.num_frames, motion.frame_time).parts is None
     margins = [check_motion(motion, s, body, db=db).validity.cop_margin_m for s in (flat, toes)]
     assert all(math.isfinite(m) for m in margins)
     assert abs(margins[0] - margins[1]) > 1e-4
