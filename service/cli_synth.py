@@ -18,7 +18,13 @@ from service.reports import synthesis_report
 from solver.body import build_body
 from solver.bvh import BVHError, read_bvh, write_bvh
 from solver.check import CheckReport, check_motion
-from solver.database import ClipNotFoundError, MotionDatabase, load_corrected, make_record
+from solver.database import (
+    ClipNotFoundError,
+    MotionDatabase,
+    load_amc,
+    load_corrected,
+    make_record,
+)
 from solver.motion import Motion
 from solver.sketch import default_basis, spec_from_clip
 from solver.synthesis import JobProgress, synthesize
@@ -36,6 +42,16 @@ def spec_from_clip_command(
             help="Basis clips ID,ID,... or 'auto' [default: same behaviour and convention]."
         ),
     ] = None,
+    asf: Annotated[
+        Path | None,
+        typer.Option(
+            help="The ASF skeleton of an AMC clip file [default: the one ASF file beside it]."
+        ),
+    ] = None,
+    fps: Annotated[
+        float | None,
+        typer.Option(help="The frame rate of an AMC clip file [default: 120, CMU's].", min=1e-3),
+    ] = None,
     mocap_dir: MocapDir = None,
 ) -> None:
     """Write the job spec an animator would sketch for a real clip: start and end poses,
@@ -45,6 +61,9 @@ def spec_from_clip_command(
     the clip itself.
 
     Example: lowdim spec-from-clip 13_11 --basis 13_13,13_39,13_40 -o jump.json
+
+    An AMC file (CMU ASF/AMC) is read on its ASF skeleton: `--asf SKELETON.asf`, or the
+    one ASF file in its folder.
     """
     db = open_database(mocap_dir)
     path = Path(clip)
@@ -52,15 +71,21 @@ def spec_from_clip_command(
         inside = _database_id(db, path)
         if inside is not None:
             clip = inside
-        if inside is None and path.suffix.lower() == ".bvh" and path.is_file():
-            record = make_record(path, str(path), path.stem)
-            motion = _load_file(path)
+        suffix = path.suffix.lower()
+        if inside is None and suffix in (".bvh", ".amc") and path.is_file():
+            clip_file = (
+                load_amc(path, path.stem, asf, fps)
+                if suffix == ".amc"
+                else load_corrected(path, path.stem)
+            )
+            record = make_record(path, str(path), path.stem, clip=clip_file)
+            motion = clip_file.motion
             twins = [r.id for r in db.index() if r.skeleton_signature == record.skeleton_signature]
             if not twins:
                 raise fail(
                     f"no database clip shares the skeleton of {path}; its character is unknown"
                 )
-            character = twins[0]
+            character = _character(db, twins, motion)
         else:
             record = db.get(clip)
             motion = db.load(clip)
@@ -80,6 +105,13 @@ def spec_from_clip_command(
     typer.echo(f"wrote {output}: {len(spec.phases)} phases, basis {spec.basis.clips}")
 
 
+def _character(db: MotionDatabase, twins: list[str], motion: Motion) -> str:
+    """Of the database clips with the file's joints, the first whose bone lengths are
+    the file's too (the same subject's skeleton), else the first."""
+    same = (t for t in twins if db.load(t).skeleton.allclose(motion.skeleton, atol=1e-6))
+    return next(same, twins[0])
+
+
 def _database_id(db: MotionDatabase, path: Path) -> str | None:
     """The id of a file that lies in the database, else None."""
     if not path.is_file():
@@ -89,10 +121,6 @@ def _database_id(db: MotionDatabase, path: Path) -> str | None:
         return None
     rel = resolved.relative_to(db.root).as_posix()
     return next((r.id for r in db.index() if r.path == rel), None)
-
-
-def _load_file(path: Path) -> Motion:
-    return load_corrected(path, path.stem).motion
 
 
 def check_command(

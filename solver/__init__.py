@@ -1,5 +1,6 @@
 """lowdim's solver: skeletons, BVH, kinematics and the low-dimensional motion optimization."""
 
+from solver.asf import ASFError, parse_amc, parse_asf, read_asf_amc
 from solver.bvh import BVHError, BVHLimits, format_bvh, parse_bvh, read_bvh, write_bvh
 from solver.motion import Motion
 from solver.optimizer import (
@@ -13,6 +14,7 @@ from solver.optimizer import (
 from solver.skeleton import EndSite, Skeleton
 
 __all__ = [
+    "ASFError",
     "BVHError",
     "BVHLimits",
     "EndSite",
@@ -25,7 +27,10 @@ __all__ = [
     "WarmStart",
     "format_bvh",
     "minimize",
+    "parse_amc",
+    "parse_asf",
     "parse_bvh",
+    "read_asf_amc",
     "read_bvh",
     "write_bvh",
 ]

@@ -196,6 +196,8 @@ BODY_LAYOUTS: dict[str, tuple[SegmentSpec, ...]] = {
         ],
     ),
 }
+# The ASF/AMC originals have the joints of the ASF-named BVH release.
+BODY_LAYOUTS["cmu-asf-amc"] = BODY_LAYOUTS["cmu-asf-bvh"]
 
 
 @dataclass(frozen=True, eq=False)

@@ -28,6 +28,7 @@ from pathlib import Path, PurePosixPath
 import torch
 from filelock import FileLock
 
+from solver.asf import read_asf_amc
 from solver.bvh import BVHError, read_bvh
 from solver.contacts import ContactPhase, contact_phases
 from solver.kinematics import end_site_positions, forward_kinematics
@@ -87,6 +88,16 @@ CONVENTIONS: tuple[Convention, ...] = (
     ),
 )
 
+# CMU ASF/AMC originals, read by solver.asf (after the BVH conventions: a BVH file with
+# the same joint names is "cmu-asf-bvh"). Each subject's skeleton is its own ASF file.
+AMC_CONVENTION = Convention(
+    "cmu-asf-amc",
+    "CMU ASF/AMC originals (31 joints named after the ASF bones, root 'hip')",
+    frozenset({"lfemur", "ltibia", "lfoot", "lowerback", "thorax"}),
+    CMU_ASF_UNIT,
+    False,
+)
+
 
 @dataclass(frozen=True)
 class ClipCorrection:
@@ -103,6 +114,13 @@ CLIP_CORRECTIONS: Mapping[str, ClipCorrection] = {
         "(-0.63 m/s^2 at 30 fps, about -10 at 120)",
     )
     for clip in ("16_01", "16_02")
+}
+
+# AMC files carry no frame rate: CMU captured at 120 fps, except where a source says.
+AMC_FPS = 120.0
+AMC_RATE_CORRECTIONS: Mapping[str, ClipCorrection] = {
+    clip: ClipCorrection(60.0, "60 fps per the source's metadata (RFC: mocap_fr = 60)")
+    for clip in ("88_01", "90_08")
 }
 
 
@@ -223,8 +241,10 @@ class MotionDatabase:
         return path
 
     def clip_files(self) -> list[str]:
-        """Relative POSIX paths of every BVH file, sorted."""
-        files = [p for p in self.root.rglob("*") if p.suffix.lower() == ".bvh" and p.is_file()]
+        """Relative POSIX paths of every BVH and AMC file, sorted."""
+        files = [
+            p for p in self.root.rglob("*") if p.suffix.lower() in (".bvh", ".amc") and p.is_file()
+        ]
         return sorted(p.relative_to(self.root).as_posix() for p in files)
 
     # -- index -------------------------------------------------------------------------
@@ -277,8 +297,7 @@ class MotionDatabase:
             files = self.clip_files()
             ids = _clip_ids(files)
             for rel in files:
-                stat = (self.root / rel).stat()
-                fingerprint = [stat.st_size, stat.st_mtime_ns]
+                fingerprint = _fingerprint(self.root / rel)
                 hit = cached.get(rel)
                 if isinstance(hit, dict) and hit.get("fingerprint") == fingerprint:
                     entries[rel] = hit
@@ -335,11 +354,53 @@ class CorrectedClip:
     header_frame_time: float
 
 
+def paired_asf(amc: Path) -> Path:
+    """The skeleton of an AMC file: the one ASF file in its folder."""
+    skeletons = sorted(p for p in amc.parent.glob("*") if p.suffix.lower() == ".asf")
+    if len(skeletons) != 1:
+        raise ValueError(
+            f"{amc.name}: its folder must hold exactly one ASF skeleton, found {len(skeletons)}"
+        )
+    return skeletons[0]
+
+
+def _fingerprint(path: Path) -> list[int]:
+    """Size and modification time of a clip's file (and an AMC file's skeleton)."""
+    stat = path.stat()
+    out = [stat.st_size, stat.st_mtime_ns]
+    if path.suffix.lower() == ".amc":
+        try:
+            asf = paired_asf(path).stat()
+            out += [asf.st_size, asf.st_mtime_ns]
+        except ValueError:
+            pass
+    return out
+
+
+def load_amc(
+    path: Path, clip_id: str, asf: Path | None = None, fps: float | None = None
+) -> CorrectedClip:
+    """An AMC clip on its ASF skeleton (the folder's, unless given) at ``fps``, else the
+    known rate of the clip (:data:`AMC_RATE_CORRECTIONS`), else CMU's 120, in SI units."""
+    correction = AMC_RATE_CORRECTIONS.get(clip_id)
+    if fps is not None:
+        note = f"frame rate {fps:g} fps, as given"
+    elif correction is not None:
+        fps, note = correction.fps, f"frame rate set to {correction.fps:g} fps: {correction.reason}"
+    else:
+        fps, note = AMC_FPS, f"AMC files carry no frame rate: CMU's {AMC_FPS:g} fps assumed"
+    motion = read_asf_amc(asf if asf is not None else paired_asf(path), path, fps)
+    return CorrectedClip(motion, AMC_CONVENTION, (note,), motion.num_frames, motion.frame_time)
+
+
 def load_corrected(
     path: Path, clip_id: str, length_units: Mapping[str, float] | None = None
 ) -> CorrectedClip:
-    """Read a BVH file and apply what is known of its convention and clip id: SI lengths,
-    T-pose frame dropped, known frame-rate errors fixed."""
+    """Read a BVH (or AMC, :func:`load_amc`) file and apply what is known of its
+    convention and clip id: SI lengths, T-pose frame dropped, known frame-rate errors
+    fixed."""
+    if path.suffix.lower() == ".amc":
+        return load_amc(path, clip_id)
     raw = read_bvh(path)
     convention = find_convention(raw.skeleton)
     notes: list[str] = []
@@ -359,10 +420,15 @@ def load_corrected(
 
 
 def make_record(
-    path: Path, rel: str, clip_id: str, length_units: Mapping[str, float] | None = None
+    path: Path,
+    rel: str,
+    clip_id: str,
+    length_units: Mapping[str, float] | None = None,
+    clip: CorrectedClip | None = None,
 ) -> ClipRecord:
-    """Index entry of one BVH file (behaviour left empty for the database to fill)."""
-    clip = load_corrected(path, clip_id, length_units)
+    """Index entry of one BVH or AMC file (behaviour left empty for the database to
+    fill); ``clip``: the file already read (an AMC file on a skeleton given apart)."""
+    clip = clip if clip is not None else load_corrected(path, clip_id, length_units)
     motion = clip.motion
     phases = tuple(contact_phases(motion)) if motion.num_frames >= 3 else ()
     return ClipRecord(

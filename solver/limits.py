@@ -136,6 +136,7 @@ JOINT_ROLES: Mapping[str, Mapping[str, JointRole]] = {
         **_sided(_LIMBS_MB, ("Left", "Right")),
     },
 }
+JOINT_ROLES = {**JOINT_ROLES, "cmu-asf-amc": JOINT_ROLES["cmu-asf-bvh"]}  # the same joints
 
 
 @dataclass(frozen=True)

@@ -10,6 +10,7 @@ import numpy as np
 import pytest
 
 from solver import read_bvh, write_bvh
+from solver.body import build_body
 from solver.database import (
     CMU_ASF_UNIT,
     ClipNotFoundError,
@@ -24,8 +25,12 @@ def db(mocap_dir: Path, tmp_path_factory: pytest.TempPathFactory) -> MotionDatab
     return MotionDatabase(mocap_dir, cache_dir=tmp_path_factory.mktemp("cache"))
 
 
-def test_every_bvh_clip_is_indexed(db: MotionDatabase, mocap_dir: Path) -> None:
-    files = sorted(p.relative_to(mocap_dir).as_posix() for p in mocap_dir.glob("*/*.bvh"))
+def test_every_bvh_and_amc_clip_is_indexed(db: MotionDatabase, mocap_dir: Path) -> None:
+    files = sorted(
+        p.relative_to(mocap_dir).as_posix()
+        for pattern in ("*/*.bvh", "*/*.amc")
+        for p in mocap_dir.glob(pattern)
+    )
     assert [r.path for r in sorted(db.index(), key=lambda r: r.path)] == files
     assert db.errors() == {}
     for record in db.index():
@@ -147,3 +152,29 @@ def test_symlink_out_of_the_database_is_refused(tmp_path: Path) -> None:
 def test_missing_database_folder(tmp_path: Path) -> None:
     with pytest.raises(FileNotFoundError, match="does not exist"):
         MotionDatabase(tmp_path / "nowhere")
+
+
+def test_amc_clips_are_read_on_their_folders_skeleton_at_their_rate(db: MotionDatabase) -> None:
+    """The ASF/AMC originals: CMU's 120 fps where nothing else is known (01_01's hops are
+    ballistic at it: ``tests/test_asf.py``), 60 fps for the flips (their source's
+    metadata), their own convention, and a body model for each."""
+    hops, flip = db.get("01_01"), db.get("88_01")
+    assert hops.convention == flip.convention == "cmu-asf-amc"
+    assert hops.fps == 120.0 and hops.frames == 2751 and "120 fps assumed" in hops.corrections[0]
+    assert flip.fps == 60.0 and flip.frames == 202 and "60 fps" in flip.corrections[0]
+    assert flip.behavior == "flip" and flip.contacts
+    motion = db.load("90_08")
+    assert motion.skeleton.length_unit == pytest.approx(0.0254 / 0.45)
+    body = build_body(motion.skeleton, "cmu-asf-amc", 70.0)
+    assert float(body.mass.sum()) == pytest.approx(70.0)
+
+
+def test_an_amc_file_needs_one_skeleton_in_its_folder(mocap_dir: Path, tmp_path: Path) -> None:
+    root = tmp_path / "db"
+    (root / "flip").mkdir(parents=True)
+    shutil.copy(mocap_dir / "flip" / "88_01.amc", root / "flip" / "88_01.amc")
+    lonely = MotionDatabase(root, cache_dir=tmp_path / "cache")
+    assert lonely.index() == [] and "exactly one ASF" in lonely.errors()["flip/88_01.amc"]
+    shutil.copy(mocap_dir / "flip" / "08.asf", root / "flip" / "08.asf")
+    paired = MotionDatabase(root, cache_dir=tmp_path / "cache")
+    assert [r.id for r in paired.index()] == ["88_01"]  # the skeleton's arrival re-indexes

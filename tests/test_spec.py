@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import shutil
 from pathlib import Path
 
 import pytest
@@ -153,4 +154,34 @@ def test_spec_from_clip_command(
         == 0
     )
     assert JobSpec.model_validate_json(out.read_text()).basis.clips == "auto"
+    get_settings.cache_clear()
+
+
+def test_spec_from_clip_reads_amc_files_on_their_skeleton(
+    mocap_dir: Path, tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """An AMC file outside the database, its ASF given apart: the character is the
+    database clip with the same subject's skeleton (08.asf: 88_01 or 90_08, not 01_01,
+    whose joints are the same but whose bones are subject 01's)."""
+    monkeypatch.setenv("LOWDIM_MOCAP_DIR", str(mocap_dir))
+    monkeypatch.setenv("LOWDIM_CACHE_DIR", str(tmp_path / "cache"))
+    get_settings.cache_clear()
+    clip, skeleton = tmp_path / "flip.amc", tmp_path / "subject.asf"
+    shutil.copy(mocap_dir / "flip" / "88_01.amc", clip)
+    shutil.copy(mocap_dir / "flip" / "08.asf", skeleton)
+    (tmp_path / "other.asf").write_text("not used: --asf names the skeleton")
+    out = tmp_path / "spec.json"
+    runner = CliRunner()
+    args = ["spec-from-clip", str(clip), "--asf", str(skeleton), "--basis", "90_08", "-o", str(out)]
+    result = runner.invoke(app, [*args, "--fps", "60"])
+    assert result.exit_code == 0, result.output
+    spec = JobSpec.model_validate_json(out.read_text())
+    assert spec.character.clip in ("88_01", "90_08") and spec.basis.clips == ["90_08"]
+    assert sum(p.duration or 0.0 for p in spec.phases) == pytest.approx(202 / 60.0, abs=0.03)
+    assert runner.invoke(app, args).exit_code == 0  # CMU's 120 fps when not given
+    halved = sum(p.duration or 0.0 for p in JobSpec.model_validate_json(out.read_text()).phases)
+    assert halved == pytest.approx(202 / 120.0, abs=0.03)
+    # without --asf the folder's two ASF files are ambiguous: a clear error, exit 1
+    result = runner.invoke(app, ["spec-from-clip", str(clip), "-o", str(out)])
+    assert result.exit_code == 1 and "exactly one ASF" in result.output
     get_settings.cache_clear()
