@@ -4,7 +4,7 @@ VENV ?= .venv
 BIN := $(VENV)/bin
 export LOWDIM_MOCAP_DIR ?= $(abspath ../shared/mocap)
 
-.PHONY: venv test lint format bench-io bench-optimizer bench-dynamics bench-synthesis bench-synthesis-ipopt bench-groundtruth bench-turns bench-dimensions bench-batch bench-service serve studio clean
+.PHONY: venv test lint format bench-io bench-optimizer bench-dynamics bench-synthesis bench-synthesis-ipopt bench-groundtruth bench-turns bench-dimensions bench-batch bench-phases bench-service serve studio clean
 
 $(BIN)/lowdim: pyproject.toml
 	test -x $(BIN)/python || $(PYTHON) -m venv $(VENV)
@@ -74,6 +74,9 @@ bench-dimensions: venv
 
 bench-batch: venv
 	$(BIN)/python -m bench.batch
+
+bench-phases: venv
+	$(BIN)/python -m bench.phases
 
 bench-service: venv
 	$(BIN)/python -m bench.service
