@@ -470,16 +470,18 @@ def phase_samples(spec: JobSpec) -> np.ndarray:
 
 
 def flight_windows(spec: JobSpec) -> np.ndarray:
-    """``(F, 2)`` lift-off and touchdown times of the flight phases; a flight must lie
-    between two phases on the ground."""
+    """``(F, 2)`` lift-off and touchdown times of the flight phases. A motion may begin
+    or end in the air (a run): that flight's parabola starts from the start pose's
+    centre of mass, or ends at the end pose's; it needs a phase on the ground somewhere."""
+    if all(p.is_flight for p in spec.phases):
+        raise ValueError("a motion needs a phase on the ground (every phase is a flight)")
     bounds = phase_bounds(spec)
     windows = []
     for i, phase in enumerate(spec.phases):
         if not phase.is_flight:
             continue
-        if i == 0 or i == len(spec.phases) - 1:
-            raise ValueError(f"phase {i}: a motion must begin and end with a contact")
-        if spec.phases[i - 1].is_flight or spec.phases[i + 1].is_flight:
+        neighbours = spec.phases[max(i - 1, 0) : i] + spec.phases[i + 1 : i + 2]
+        if any(p.is_flight for p in neighbours):
             raise ValueError(f"phase {i}: two flight phases in a row make one flight")
         windows.append((bounds[i], bounds[i + 1]))
     return np.array(windows, dtype=np.float64).reshape(-1, 2)
@@ -724,7 +726,8 @@ def velocity_stencils(
 ) -> tuple[np.ndarray, np.ndarray]:
     """``(F, 2, 3)`` sample indices of the one-sided three-point velocity stencils over
     the stance samples before each lift-off (ending at it) and after each touchdown
-    (starting at it), and their weights."""
+    (starting at it), and their weights (zero where a flight begins or ends the motion:
+    no stance there, the pose's sample itself three times)."""
     S = len(times)
     before = np.clip(lift_off[:, None] + np.arange(-2, 1)[None, :], 0, S - 1)
     after = np.clip(touchdown[:, None] + np.arange(0, 3)[None, :], 0, S - 1)
@@ -732,6 +735,9 @@ def velocity_stencils(
     ends = np.stack((lift_off, touchdown), axis=1)
     weights = np.zeros(stencil.shape)
     for f, side in np.ndindex(*ends.shape):
+        at_an_end = (side == 0 and ends[f, side] == 0) or (side == 1 and ends[f, side] == S - 1)
+        if at_an_end:  # a flight at the motion's start or end: no stance on that side
+            continue
         weights[f, side] = difference_weights(times[stencil[f, side]], times[ends[f, side]], 1)
     return stencil, weights
 
@@ -1193,7 +1199,9 @@ def _ballistic_flight(problem: Problem, q: Tensor, timing: Timing) -> tuple[Tens
     weights = problem.velocity_weights.to(q.dtype)[None, :, :, :, None]
     if timing.warped:  # the stencils differentiate in tau: d/dt = d/dtau / r
         weights = weights / timing.rate[:, ends][..., None, None]
-    gap = (weights * stance).sum(-2) - parabola
+    # No stance before a flight that begins the motion or after one that ends it.
+    has_stance = (problem.velocity_weights != 0).any(-1)[None, :, :, None]  # (1, F, 2, 1)
+    gap = torch.where(has_stance, (weights * stance).sum(-2) - parabola, 0.0)
     if samples.numel() == 0:
         return q, gap
     flight = problem.flight_phase[samples]
