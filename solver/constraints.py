@@ -239,6 +239,28 @@ def clearance_constraints(
     return gap.flatten(1), ["ground_clearance"] * gap[0].numel()
 
 
+def swing_foot_constraints(
+    problem: Problem, dynamics: InverseDynamicsResult
+) -> tuple[Tensor, list[str]]:
+    """``-y <= 0`` for the heel and the toe of every foot in the air (m): a swinging foot
+    does not pass through the ground (a foot down stands on it by its IK)."""
+    k = dynamics.kinematics
+    heights = []
+    for side, foot in enumerate(problem.feet):
+        up = ~problem.down[:, side]
+        if not bool(up.any()):
+            continue
+        row = k.joints.index(foot.joint)
+        R, origin = k.rotation[:, up, row], k.origin[:, up, row]  # (B, S_up, 3, 3), (B, S_up, 3)
+        for point in (foot.heel, foot.toe):
+            local = torch.tensor(point, dtype=origin.dtype)
+            heights.append((origin + (R @ local[:, None])[..., 0])[..., 1])
+    if not heights:
+        return k.origin[:, :, 0, 0][:, :0], []
+    values = -torch.cat(heights, dim=-1)
+    return values, ["swing_foot"] * values.shape[1]
+
+
 def reach_constraints(motion: Trajectory) -> tuple[Tensor, list[str]]:
     flat = motion.reach_excess.flatten(1)
     return flat, ["contact_reach"] * flat.shape[1]
@@ -308,6 +330,7 @@ def constraints(
         clearance_constraints(problem, dynamics),
         clock_rate_constraints(problem, motion),
         pitch_sign_constraints(problem, motion),
+        swing_foot_constraints(problem, dynamics),
     ]
     early_ground = problem.spec.solver.stage1_ground_forces
     if stage == 2 or early_ground:

@@ -15,17 +15,11 @@ from solver.ground import HEEL, TOE, TOE_STRIP, WHOLE, foot_geometry, heel_lift_
 from solver.kinematics import forward_kinematics
 from solver.problem import build_problem, heel_contact_feet, lower_bounds, trajectory
 from solver.synthesis import StageEvaluator
-from tests.specs import sketch_13_11
 
 
 @pytest.fixture(scope="module")
-def db(mocap_dir, tmp_path_factory) -> MotionDatabase:
-    return MotionDatabase(mocap_dir, cache_dir=tmp_path_factory.mktemp("cache"))
-
-
-@pytest.fixture(scope="module")
-def whole(db: MotionDatabase) -> JobSpec:
-    return sketch_13_11(db, sample_fps=15.0, control_points=10)
+def whole(jump_spec: JobSpec) -> JobSpec:
+    return jump_spec
 
 
 def with_part(spec: JobSpec, phase: int, part: str) -> JobSpec:
@@ -147,3 +141,23 @@ def test_a_heel_strike_turns_the_foot_about_its_heel(db: MotionDatabase, whole: 
     assert toes_up.numel() == stance_rows
     assert int((toes_up > 0).sum()) == stance_rows - heel_rows
     assert int((heels_up > 0).sum()) == heel_rows > 0
+
+
+def test_a_foot_in_the_air_keeps_its_heel_and_toe_above_the_ground(
+    db: MotionDatabase, whole: JobSpec
+) -> None:
+    """The ``swing_foot`` rows are minus the heights of the heel and toe of every foot in
+    the air, as forward kinematics of the sampled channels puts them."""
+    problem = build_problem(db, whole)
+    x = problem.initial.clone()
+    with torch.no_grad():
+        motion = trajectory(problem, x)
+        cons = StageEvaluator(problem, 1).evaluate(x)[3]
+    rows = cons.ineq[0, torch.tensor([f == "swing_foot" for f in cons.ineq_families])]
+    expected = []
+    for side in range(2):
+        up = ~problem.down[:, side]
+        heel, toe = foot_points(problem, motion, side)
+        expected += [-heel[up, 1], -toe[up, 1]]
+    torch.testing.assert_close(rows, torch.cat(expected), rtol=0, atol=1e-10)
+    assert rows.numel() == 2 * int((~problem.down).sum())
