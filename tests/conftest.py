@@ -9,6 +9,10 @@ from pathlib import Path
 
 import pytest
 
+from schemas.spec import JobSpec
+from solver.database import MotionDatabase
+from tests.specs import sketch_13_11
+
 
 def _mocap_dir() -> Path:
     value = os.environ.get("LOWDIM_MOCAP_DIR")
@@ -24,6 +28,19 @@ def _mocap_dir() -> Path:
 def mocap_dir() -> Path:
     """The motion-capture database folder."""
     return _mocap_dir()
+
+
+@pytest.fixture(scope="module")
+def db(mocap_dir: Path, tmp_path_factory: pytest.TempPathFactory) -> MotionDatabase:
+    """The database with an index cache of the test module's own."""
+    return MotionDatabase(mocap_dir, cache_dir=tmp_path_factory.mktemp("cache"))
+
+
+@pytest.fixture(scope="module")
+def jump_spec(db: MotionDatabase) -> JobSpec:
+    """13_11's whole forward jump, sketched, on a coarse grid: 15 samples per second and
+    10 control points (a small problem for unit tests)."""
+    return sketch_13_11(db, sample_fps=15.0, control_points=10)
 
 
 def all_bvh_clips() -> list[Path]:

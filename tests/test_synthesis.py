@@ -30,13 +30,8 @@ from tests.specs import BASIS, sketch_13_11
 
 
 @pytest.fixture(scope="module")
-def db(mocap_dir, tmp_path_factory) -> MotionDatabase:
-    return MotionDatabase(mocap_dir, cache_dir=tmp_path_factory.mktemp("cache"))
-
-
-@pytest.fixture(scope="module")
-def spec(db: MotionDatabase) -> JobSpec:
-    return sketch_13_11(db, sample_fps=15.0, control_points=10)
+def spec(jump_spec: JobSpec) -> JobSpec:
+    return jump_spec
 
 
 def test_differences_on_an_uneven_grid_are_exact_on_quadratics() -> None:

@@ -25,19 +25,13 @@ from solver.problem import (
 from solver.spline import UniformBSpline
 from solver.synthesis import StageEvaluator, synthesize
 from solver.timing import nominal_times, warp_matrices, warped_timing
-from tests.specs import sketch_13_11
 
 BOUNDS = np.array([0.0, 0.8, 1.17, 2.0, 2.3])
 
 
 @pytest.fixture(scope="module")
-def db(mocap_dir, tmp_path_factory) -> MotionDatabase:
-    return MotionDatabase(mocap_dir, cache_dir=tmp_path_factory.mktemp("cache"))
-
-
-@pytest.fixture(scope="module")
-def spec(db: MotionDatabase) -> JobSpec:
-    return sketch_13_11(db, sample_fps=15.0, control_points=10)
+def spec(jump_spec: JobSpec) -> JobSpec:
+    return jump_spec
 
 
 def with_open_flight(spec: JobSpec, low: float, high: float) -> JobSpec:
