@@ -43,6 +43,12 @@ ROOT_NAME = "hip"
 CHANNEL_ORDER = "ZYX"  # every joint's rotation channels: R = Rz Ry Rx
 _DOF_AXES = {"rx": "X", "ry": "Y", "rz": "Z"}
 _ROOT_FIELDS = {"TX", "TY", "TZ", "RX", "RY", "RZ"}
+_ROOT_DEFAULTS = {
+    "order": "TX TY TZ RX RY RZ",
+    "axis": "XYZ",
+    "position": "0 0 0",
+    "orientation": "0 0 0",
+}
 
 
 class ASFError(BVHError):
@@ -111,7 +117,7 @@ def _lines(raw: bytes, source: str, limits: BVHLimits) -> list[str]:
     return text.splitlines()
 
 
-def _numbers(words: list[str], count: int, what: str, line: int, source: str) -> np.ndarray:
+def _numbers(words: list[str], count: int, what: str, line: int | None, source: str) -> np.ndarray:
     if len(words) != count:
         raise ASFError(f"{what} needs {count} numbers, got {len(words)}", line, source)
     try:
@@ -125,7 +131,7 @@ def _numbers(words: list[str], count: int, what: str, line: int, source: str) ->
     return values
 
 
-def _axis_order(word: str, line: int, source: str) -> str:
+def _axis_order(word: str, line: int | None, source: str) -> str:
     order = word.upper()
     if sorted(order) != ["X", "Y", "Z"]:
         raise ASFError(f"axis order must be a permutation of XYZ, got {word!r}", line, source)
@@ -286,31 +292,22 @@ def parse_asf(
         if required not in sections:
             raise ASFError(f"no {required} section", source=source)
     length, degrees = _units(sections.get(":units", []), source)
-    root = {words[0].lower(): (number, words[1:]) for number, words in sections[":root"]}
-    order = tuple(
-        w.upper() for w in root.get("order", (0, ["TX", "TY", "TZ", "RX", "RY", "RZ"]))[1]
-    )
+    # What a root section leaves out is the Acclaim default (no line to point at).
+    root: dict[str, tuple[int | None, list[str]]] = {
+        key: (None, text.split()) for key, text in _ROOT_DEFAULTS.items()
+    }
+    root |= {words[0].lower(): (number, words[1:]) for number, words in sections[":root"]}
+    order_line, order_words = root["order"]
+    order = tuple(w.upper() for w in order_words)
     if set(order) != _ROOT_FIELDS or len(order) != 6:
         raise ASFError(
-            f"root order must hold TX TY TZ RX RY RZ once each, got {order}",
-            root.get("order", (None, []))[0],
-            source,
+            f"root order must hold TX TY TZ RX RY RZ once each, got {order}", order_line, source
         )
-    axis_line, axis_words = root.get("axis", (None, ["XYZ"]))
-    root_axis = _axis_order(axis_words[0] if axis_words else "", axis_line or 0, source)
-    position = _numbers(
-        root.get("position", (0, ["0", "0", "0"]))[1],
-        3,
-        "root position",
-        root.get("position", (0,))[0],
-        source,
-    )
+    axis_line, axis_words = root["axis"]
+    root_axis = _axis_order(axis_words[0] if axis_words else "", axis_line, source)
+    position = _numbers(root["position"][1], 3, "root position", root["position"][0], source)
     orientation = _numbers(
-        root.get("orientation", (0, ["0", "0", "0"]))[1],
-        3,
-        "root orientation",
-        root.get("orientation", (0,))[0],
-        source,
+        root["orientation"][1], 3, "root orientation", root["orientation"][0], source
     )
     bones = _bones(sections[":bonedata"], degrees, source, limits)
     parents = _hierarchy(sections[":hierarchy"], bones, source)

@@ -373,18 +373,18 @@ def time_average(problem: Problem, timing: Timing | None = None) -> Tensor:
 def _block_bounds(
     problem: Problem, durations: list[float], fill: Mapping[str, float | Tensor]
 ) -> Tensor:
-    """``(N,)``: ``durations`` for the open phases' block, ``fill[name]`` for the others'
-    (a number for every entry, or the block's own values)."""
+    """``(N,)``: ``durations`` for the open phases' block, ``fill[name]`` for each other
+    block (one number for all its entries, or the block's own values)."""
     blocks = []
     for name, size in problem.sizes().items():
-        value = fill.get(name)
+        value = fill[name]
         if name == "durations":
             blocks.append(float_tensor(durations))
         elif isinstance(value, Tensor):
             blocks.append(value.to(torch.float64))
         else:
-            blocks.append(torch.full((size,), float(value if value is not None else 0.0)))
-    return torch.cat(blocks).to(torch.float64)
+            blocks.append(torch.full((size,), float(value), dtype=torch.float64))
+    return torch.cat(blocks)
 
 
 def heel_contact_feet(problem: Problem) -> tuple[bool, bool]:
