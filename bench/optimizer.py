@@ -32,7 +32,7 @@ import os
 import platform
 import time
 from collections.abc import Callable
-from dataclasses import asdict, dataclass
+from dataclasses import asdict, dataclass, replace
 from pathlib import Path
 
 import numpy as np
@@ -42,6 +42,7 @@ from scipy.interpolate import BSpline
 from torch import Tensor
 
 from solver import MinimizeResult, OptimizerOptions, Progress, minimize
+from solver.optimizer import INNER_SOLVERS
 
 RESULTS = Path(__file__).parent / "results"
 Function = Callable[[Tensor], Tensor]
@@ -267,7 +268,7 @@ class Trace:
     violation: list[float]
 
 
-def lowdim_trace(problem: SplineProblems) -> tuple[Trace, MinimizeResult]:
+def lowdim_trace(problem: SplineProblems, inner_solver: str) -> tuple[Trace, MinimizeResult]:
     seconds: list[float] = []
     objective: list[float] = []
     violation: list[float] = []
@@ -278,7 +279,8 @@ def lowdim_trace(problem: SplineProblems) -> tuple[Trace, MinimizeResult]:
         objective.append(p.objective)
         violation.append(p.max_violation)
 
-    result = solve(problem, bench_options(1e-9), callback=record)
+    options = replace(bench_options(1e-9), inner_solver=inner_solver)
+    result = solve(problem, options, callback=record)
     return Trace(seconds, objective, violation), result
 
 
@@ -380,9 +382,11 @@ def time_to_target(trace: Trace, best: float) -> float | None:
 
 @dataclass(frozen=True)
 class IpoptRow:
-    """Time to the common target (None: never reached) for one problem."""
+    """Time to the common target (None: never reached) for one problem and one inner
+    solver of lowdim's."""
 
     problem: int
+    inner_solver: str
     best_objective: float
     lowdim_final_objective: float
     ipopt_final_objective: float
@@ -395,28 +399,35 @@ class IpoptRow:
 
 
 def ipopt_table(problems: SplineProblems) -> list[IpoptRow]:
+    """Each problem by IPOPT and by lowdim with each inner solver; the target is the
+    best objective any of them reached feasibly."""
     rows = []
     for b in range(IPOPT_PROBLEMS):
         problem = problems.take(slice(b, b + 1))
-        ours, result = lowdim_trace(problem)
+        ours = {inner: lowdim_trace(problem, inner) for inner in INNER_SOLVERS}
         theirs, f_ipopt, v_ipopt, status = ipopt_trace(problem)
-        candidates = [(float(result.fun[0]), float(result.max_violation[0])), (f_ipopt, v_ipopt)]
+        candidates = [
+            (float(result.fun[0]), float(result.max_violation[0])) for _, result in ours.values()
+        ] + [(f_ipopt, v_ipopt)]
         best = min(f for f, v in candidates if v <= TOLERANCE)
-        t_ours, t_theirs = time_to_target(ours, best), time_to_target(theirs, best)
-        rows.append(
-            IpoptRow(
-                problem=b,
-                best_objective=best,
-                lowdim_final_objective=candidates[0][0],
-                ipopt_final_objective=f_ipopt,
-                ipopt_status=status,
-                lowdim_iterations=len(ours.seconds),
-                ipopt_iterations=len(theirs.seconds),
-                lowdim_s=t_ours,
-                ipopt_s=t_theirs,
-                ratio=None if t_ours is None or t_theirs is None else t_ours / t_theirs,
+        t_theirs = time_to_target(theirs, best)
+        for inner, (trace, result) in ours.items():
+            t_ours = time_to_target(trace, best)
+            rows.append(
+                IpoptRow(
+                    problem=b,
+                    inner_solver=inner,
+                    best_objective=best,
+                    lowdim_final_objective=float(result.fun[0]),
+                    ipopt_final_objective=f_ipopt,
+                    ipopt_status=status,
+                    lowdim_iterations=len(trace.seconds),
+                    ipopt_iterations=len(theirs.seconds),
+                    lowdim_s=t_ours,
+                    ipopt_s=t_theirs,
+                    ratio=None if t_ours is None or t_theirs is None else t_ours / t_theirs,
+                )
             )
-        )
     return rows
 
 
@@ -450,11 +461,21 @@ def print_tables(batching: list[BatchRow], against: list[IpoptRow]) -> None:
             f"{row.max_abs_x_difference_vs_sequential:.1e}",
         )
         print("".join(f"{c:>13}" for c in cells))
-    columns = ("problem", "lowdim s", "IPOPT s", "ratio", "lowdim its", "IPOPT its", "best f")
+    columns = (
+        "problem",
+        "inner",
+        "lowdim s",
+        "IPOPT s",
+        "ratio",
+        "lowdim its",
+        "IPOPT its",
+        "best f",
+    )
     print("\n" + "".join(f"{h:>13}" for h in columns))
     for r in against:
         values = (
             str(r.problem),
+            r.inner_solver,
             seconds(r.lowdim_s),
             seconds(r.ipopt_s),
             "-" if r.ratio is None else f"{r.ratio:.2f}",
@@ -464,7 +485,8 @@ def print_tables(batching: list[BatchRow], against: list[IpoptRow]) -> None:
         )
         print("".join(f"{c:>13}" for c in values))
     largest = batching[-1]
-    ipopt_times = [r.ipopt_s for r in against if r.ipopt_s is not None]
+    per_problem = {r.problem: r.ipopt_s for r in against}
+    ipopt_times = [t for t in per_problem.values() if t is not None]
     print(
         f"\nlowdim batched (B = {largest.B}, own 1e-6 tolerances): "
         f"{largest.batched_s / largest.B:.2f} s per problem; IPOPT to the target: "

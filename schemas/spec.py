@@ -170,6 +170,14 @@ class SolverOptions(_Model):
         le=1,
         description="projected gradient of the scaled Lagrangian accepted as stationary",
     )
+    inner_solver: Literal["lbfgs", "newton-cg"] = Field(
+        default="lbfgs",
+        description="subproblem solver: projected L-BFGS, or truncated Newton on exact "
+        "Hessian-vector products",
+    )
+    max_cg_iterations: int = Field(
+        default=20, ge=1, le=1000, description="conjugate-gradient steps per Newton step"
+    )
     two_stages: bool = Field(default=True, description="first without torque and force constraints")
     stage1_ground_forces: bool = Field(
         default=False,

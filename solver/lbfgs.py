@@ -16,6 +16,7 @@ Shapes: ``z, g, d: (B, n)``; memory ``s, y: (m, B, n)``; per-problem scalars ``(
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import dataclass, replace
 from typing import Any
 
@@ -101,15 +102,16 @@ def initial_scaling(memory: CurvatureMemory) -> Tensor:
     return torch.where(memory.has_pairs, (s_new * y_new).sum(-1) / yy.clamp_min(1e-300), 1.0)
 
 
-def inverse_hessian_product(
-    memory: CurvatureMemory, q: Tensor, free: Tensor | None = None
-) -> Tensor:
-    """``H q`` for every problem by the L-BFGS two-loop recursion (Nocedal & Wright,
+def inverse_hessian(
+    memory: CurvatureMemory, free: Tensor | None = None
+) -> Callable[[Tensor], Tensor]:
+    """``q -> H q`` for every problem by the L-BFGS two-loop recursion (Nocedal & Wright,
     Alg. 7.4), with ``H_0 = gamma I`` and ``gamma = s.y / y.y`` of the newest pair (eq. 7.20).
 
     q: ``(B, n)`` -> ``(B, n)``. Problems without pairs get ``H = I``. With ``free: (B, n)``
     bool, the pairs are restricted to the free variables (the reduced quasi-Newton matrix
-    of the face the iterate is on; pairs without positive curvature there drop out).
+    of the face the iterate is on; pairs without positive curvature there drop out), once
+    for all the products of the returned operator.
     """
     s, y, rho = memory.s, memory.y, memory.rho
     gamma = initial_scaling(memory)
@@ -124,16 +126,27 @@ def inverse_hessian_product(
         reduced = torch.where(curved, 1.0 / torch.where(curved, sy, 1.0), 0.0)
         rho = torch.where(on_face, reduced, rho)
         gamma = torch.where(on_face, _newest_scaling(y, rho), gamma)
-    m = rho.shape[0]
-    alphas: list[Tensor] = [q.new_zeros(q.shape[0])] * m
-    for i in reversed(range(m)):
-        alphas[i] = rho[i] * torch.linalg.vecdot(s[i], q)
-        q = torch.addcmul(q, alphas[i][:, None], y[i], value=-1.0)
-    r = gamma[:, None] * q
-    for i in range(m):
-        beta = rho[i] * torch.linalg.vecdot(y[i], r)
-        r = torch.addcmul(r, (alphas[i] - beta)[:, None], s[i])
-    return r
+
+    def product(q: Tensor) -> Tensor:
+        m = rho.shape[0]
+        alphas: list[Tensor] = [q.new_zeros(q.shape[0])] * m
+        for i in reversed(range(m)):
+            alphas[i] = rho[i] * torch.linalg.vecdot(s[i], q)
+            q = torch.addcmul(q, alphas[i][:, None], y[i], value=-1.0)
+        r = gamma[:, None] * q
+        for i in range(m):
+            beta = rho[i] * torch.linalg.vecdot(y[i], r)
+            r = torch.addcmul(r, (alphas[i] - beta)[:, None], s[i])
+        return r
+
+    return product
+
+
+def inverse_hessian_product(
+    memory: CurvatureMemory, q: Tensor, free: Tensor | None = None
+) -> Tensor:
+    """``H q`` of :func:`inverse_hessian` for one ``q: (B, n)``."""
+    return inverse_hessian(memory, free)(q)
 
 
 def _newest_scaling(y: Tensor, rho: Tensor) -> Tensor:

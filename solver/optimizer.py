@@ -41,8 +41,11 @@ from solver.lbfgs import (
     LineSearch,
     WolfeOptions,
     advance_line_search,
+    binding,
     empty_memory,
     forget,
+    initial_scaling,
+    inverse_hessian,
     project,
     projected_direction,
     projected_gradient_norm,
@@ -50,6 +53,7 @@ from solver.lbfgs import (
     start_line_search,
     trial_points,
 )
+from solver.newton import newton_direction
 
 BatchFunction = Callable[[Tensor], Tensor]
 _T = TypeVar("_T")
@@ -104,6 +108,9 @@ class OuterIterate:
     penalty: float
 
 
+INNER_SOLVERS = ("lbfgs", "newton-cg")
+
+
 @dataclass(frozen=True)
 class OptimizerOptions:
     """Everything that steers :func:`minimize`.
@@ -136,7 +143,11 @@ class OptimizerOptions:
     ``(B, n)``: typical magnitudes of ``x``) makes the optimizer work on
     ``z = x / variable_scale``.
 
-    Inner solver: ``memory`` L-BFGS pairs; strong Wolfe constants ``wolfe_c1``,
+    Inner solver: ``inner_solver`` "lbfgs" (projected L-BFGS, one gradient per trial
+    point) or "newton-cg" (truncated Newton: conjugate gradients on exact Hessian-vector
+    products of the augmented Lagrangian, by a second reverse pass through the gradient,
+    at most ``max_cg_iterations`` per step, preconditioned by the L-BFGS pairs;
+    :mod:`solver.newton`); ``memory`` L-BFGS pairs; strong Wolfe constants ``wolfe_c1``,
     ``wolfe_c2``; ``max_line_search_evaluations`` per line search.
 
     ``dtype``: float64 or float32. ``record_history``: keep one :class:`OuterIterate` per
@@ -169,6 +180,8 @@ class OptimizerOptions:
     wolfe_c1: float = 1e-4
     wolfe_c2: float = 0.9
     max_line_search_evaluations: int = 20
+    inner_solver: str = "lbfgs"
+    max_cg_iterations: int = 50
     dtype: torch.dtype = torch.float64
     record_history: bool = False
     should_stop: Callable[[], bool | Tensor] | None = field(default=None, compare=False)
@@ -192,6 +205,7 @@ class OptimizerOptions:
             "max_iterations": self.max_iterations,
             "infeasibility_stall": self.infeasibility_stall,
             "max_line_search_evaluations": self.max_line_search_evaluations,
+            "max_cg_iterations": self.max_cg_iterations,
         }
         for name, count in counts.items():
             if not count >= 1:
@@ -212,6 +226,11 @@ class OptimizerOptions:
         ):
             if not 0 < value < 1:
                 raise ValueError(f"options.{name} must be in (0, 1), got {value}")
+        if self.inner_solver not in INNER_SOLVERS:
+            raise ValueError(
+                f"options.inner_solver must be one of {', '.join(INNER_SOLVERS)}, "
+                f"got {self.inner_solver!r}"
+            )
         if not 0 < self.compaction <= 1:
             raise ValueError(f"options.compaction must be in (0, 1], got {self.compaction}")
         if not 0 < self.wolfe_c1 < self.wolfe_c2 < 1:
@@ -237,7 +256,8 @@ class MinimizeResult:
     unscaled problem (``grad f + J_E^T l_E + J_I^T l_I`` is stationary); stationarity:
     ``(B,)`` projected gradient of the scaled Lagrangian at the last subproblem's end;
     penalty: ``(B,)`` on the scaled problem; objective_scale: ``(B,)`` the factor ``f``
-    was scaled by; evaluations: batched function evaluations; wall_time: seconds;
+    was scaled by; evaluations: batched function evaluations; hessian_products: batched
+    Hessian-vector products (``newton-cg``); wall_time: seconds;
     history: per problem, one :class:`OuterIterate` per subproblem when requested.
     """
 
@@ -255,6 +275,7 @@ class MinimizeResult:
     evaluations: int
     wall_time: float
     history: tuple[tuple[OuterIterate, ...], ...] | None = None
+    hessian_products: int = 0
 
     @property
     def converged(self) -> Tensor:
@@ -367,6 +388,7 @@ class _State:
     stationarity: Tensor
     best: _Best
     evaluations: int
+    hessian_products: int = 0
 
     @property
     def running(self) -> Tensor:
@@ -782,17 +804,96 @@ def _first_step(memory: CurvatureMemory, d: Tensor) -> Tensor:
     return torch.where(memory.has_pairs, 1.0, 1.0 / torch.where(size > 0, size, 1.0))
 
 
-def _begin_iterations(problem: _Problem, state: _State, rows: Tensor) -> _State:
+def _hessian_operator(problem: _Problem, z: Tensor, sub: _Subproblem) -> Callable[[Tensor], Tensor]:
+    """``v -> H v`` with ``H`` the Hessian of every row's scaled augmented Lagrangian at
+    ``z: (B, n)`` (``(B, n) -> (B, n)``): the gradient's graph is kept and each product is
+    one reverse pass through it. Rows do not mix, since the problems are independent."""
+    with torch.enable_grad():
+        z = z.detach().requires_grad_(True)
+        f, c_eq, c_ineq = _values(problem, problem.to_x(z))
+        value = augmented_lagrangian(
+            problem.objective_scale * f,
+            problem.eq_scale * c_eq,
+            problem.ineq_scale * c_ineq,
+            sub.lam,
+            sub.mu,
+            sub.rho,
+        )
+        grad = (
+            torch.autograd.grad(value.sum(), z, create_graph=True, allow_unused=True)[0]
+            if value.requires_grad
+            else None
+        )
+
+    def product(v: Tensor) -> Tensor:
+        if grad is None or not grad.requires_grad:
+            return torch.zeros_like(v)
+        with torch.enable_grad():
+            (hv,) = torch.autograd.grad(grad, z, v, retain_graph=True, allow_unused=True)
+        return torch.zeros_like(v) if hv is None else hv.detach()
+
+    return product
+
+
+def _truncated_newton_direction(
+    problem: _Problem, state: _State, rows: Tensor, options: OptimizerOptions
+) -> tuple[Tensor, Tensor, int]:
+    """The truncated-Newton direction of the rows in ``rows: (B,)`` on their free
+    variables, components that would leave the box at once set to zero: ``d: (B, n)``,
+    ``restarted: (B,)`` (no descent: the scaled steepest descent instead) and the number
+    of batched Hessian-vector products used."""
+    z, g = state.z, state.evaluation.grad
+    free = ~binding(z, g, problem.lower, problem.upper)
+    product = _hessian_operator(problem, z, state.sub)
+    count = 0
+
+    def counted(v: Tensor) -> Tensor:
+        nonlocal count
+        count += 1
+        return product(v)
+
+    newton = newton_direction(
+        counted,
+        g,
+        free,
+        inverse_hessian(state.memory, free),
+        options.max_cg_iterations,
+        rows,
+    )
+    d = newton.d
+    leaving = ((z <= problem.lower) & (d < 0)) | ((z >= problem.upper) & (d > 0))
+    d = torch.where(leaving, 0.0, d)
+    g_free = g * free
+    slope = (g * d).sum(-1)
+    size = torch.linalg.vector_norm(g_free, dim=-1) * torch.linalg.vector_norm(d, dim=-1)
+    restarted = ~(slope < -1e-12 * size)
+    d = torch.where(restarted[:, None], -initial_scaling(state.memory)[:, None] * g_free, d)
+    return d, restarted, count
+
+
+def _begin_iterations(
+    problem: _Problem, state: _State, rows: Tensor, options: OptimizerOptions
+) -> _State:
     """Start an inner iteration for the problems in ``rows: (B,)``: the projected L-BFGS
-    direction and a line search along it (the other rows keep theirs)."""
+    or truncated-Newton direction and a line search along it (the other rows keep
+    theirs)."""
     ev = state.evaluation
-    d, restarted = projected_direction(state.memory, state.z, ev.grad, problem.lower, problem.upper)
-    first_step = _first_step(state.memory, d)
+    products = 0
+    if options.inner_solver == "newton-cg" and bool(rows.any()):
+        d, restarted, products = _truncated_newton_direction(problem, state, rows, options)
+        # A Newton step has its natural length; a steepest-descent fallback does not.
+        first_step = torch.where(restarted, _first_step(state.memory, d), 1.0)
+    else:
+        d, restarted = projected_direction(
+            state.memory, state.z, ev.grad, problem.lower, problem.upper
+        )
+        first_step = _first_step(state.memory, d)
     search = start_line_search(state.z, d, ev, first_step, rows)
     return replace(
         state,
         memory=forget(state.memory, restarted & rows),
         search=search.where(rows, state.search),
+        hessian_products=state.hessian_products + products,
     )
 
 
@@ -883,7 +984,7 @@ def _next_actions(
         state,
         status=torch.where(exhausted, _CODES[Status.MAX_ITERATIONS], state.status),
     )
-    return _begin_iterations(problem, state, going_on & ~exhausted)
+    return _begin_iterations(problem, state, going_on & ~exhausted, options)
 
 
 def _stop_requested(options: OptimizerOptions, batch: int, rows: Tensor) -> Tensor:
@@ -994,6 +1095,7 @@ def _result(
         penalty=state.sub.rho,
         objective_scale=problem.objective_scale,
         evaluations=state.evaluations,
+        hessian_products=state.hessian_products,
         wall_time=time.perf_counter() - started,
         history=None if history is None else tuple(tuple(h) for h in history),
     )

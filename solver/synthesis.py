@@ -317,6 +317,8 @@ def solve_batch(
             tolerance_stationarity=solver.optimality_tolerance,
             scale_constraints=False,
             initial_penalty=INITIAL_PENALTY,
+            inner_solver=solver.inner_solver,
+            max_cg_iterations=solver.max_cg_iterations,
             should_stop=stops,
         )
         on_progress = None if callback is None else _progress_callback(callback, stage, stages)

@@ -13,6 +13,7 @@ import math
 import time
 import warnings
 from collections.abc import Callable
+from dataclasses import replace
 
 import numpy as np
 import pytest
@@ -22,6 +23,7 @@ from cyipopt import minimize_ipopt
 from torch import Tensor
 
 from solver import MinimizeResult, OptimizerOptions, Progress, Status, WarmStart, minimize
+from solver.optimizer import INNER_SOLVERS
 from tests.hock_schittkowski import PROBLEMS, HSProblem
 
 NumpyFunction = Callable[[np.ndarray], np.ndarray]
@@ -118,11 +120,12 @@ REGULAR = [name for name in PROBLEMS if name != "hs13"]
 Solutions = dict[str, tuple[MinimizeResult, list[MinimizeResult], MinimizeResult]]
 
 
-@pytest.fixture(scope="module")
-def solutions() -> Solutions:
-    """Each problem from three starts: batched, one start at a time, and batched with
-    finished problems dropped from the batch (``restrict``; these problems carry no
-    per-row data, so the restricted functions are the same ones)."""
+@pytest.fixture(scope="module", params=INNER_SOLVERS)
+def solutions(request: pytest.FixtureRequest) -> Solutions:
+    """Each problem from three starts, by each inner solver: batched, one start at a
+    time, and batched with finished problems dropped from the batch (``restrict``; these
+    problems carry no per-row data, so the restricted functions are the same ones)."""
+    options = OptimizerOptions(inner_solver=request.param)
     out = {}
     for name, problem in PROBLEMS.items():
         x0 = starts(problem)
@@ -130,11 +133,11 @@ def solutions() -> Solutions:
             problem,
             x0,
             restrict=lambda rows, p=problem: (p.fun, p.eq, p.ineq),
-            options=OptimizerOptions(compaction=1.0),
+            options=replace(options, compaction=1.0),
         )
         out[name] = (
-            solve(problem, x0),
-            [solve(problem, x0[i : i + 1]) for i in range(3)],
+            solve(problem, x0, options=options),
+            [solve(problem, x0[i : i + 1], options=options) for i in range(3)],
             compacted,
         )
     return out
@@ -150,6 +153,7 @@ def test_batched_equals_one_by_one(name: str, solutions: Solutions) -> None:
         assert torch.equal(getattr(compacted, field), getattr(batched, field)), field
     assert compacted.status == batched.status
     assert compacted.evaluations == batched.evaluations
+    assert compacted.hessian_products == batched.hessian_products
 
 
 @pytest.mark.parametrize("name", REGULAR)
@@ -650,6 +654,8 @@ def test_invalid_input_names_the_argument(kwargs: dict[str, object], message: st
         ("wolfe_c2", 1e-5),
         ("time_limit", -1.0),
         ("dtype", torch.int64),
+        ("inner_solver", "bfgs"),
+        ("max_cg_iterations", 0),
     ],
 )
 def test_invalid_options(field: str, value: object) -> None:
