@@ -1,4 +1,4 @@
-"""The batched augmented-Lagrangian L-BFGS optimizer on a problem the size of a motion job.
+"""The batched augmented-Lagrangian optimizer on a problem the size of a motion job.
 
 Run as ``python -m bench.optimizer`` (``make bench-optimizer``). Prints two tables and
 writes ``bench/results/optimizer.json``:
@@ -7,11 +7,15 @@ writes ``bench/results/optimizer.json``:
    solved in one batch, against the same problems solved one after another; the ratio of
    wall times (best of two runs each) is what batching buys. Batched twice: every problem
    evaluated to the end, and compacted (finished problems leave the batch through
-   ``minimize``'s ``restrict``; the same results bit for bit, checked).
+   ``minimize``'s ``restrict``; the same results bit for bit, checked); for the L-BFGS
+   and the truncated-Newton inner solvers.
 2. against IPOPT (cyipopt, limited-memory Hessian, the same torch gradients and exact
    constraint Jacobians by ``torch.func.jacfwd`` with the problem's sparsity): wall time
-   until an iterate is within 1e-6 (relative) of the best objective either solver found
-   with a violation below 1e-6, read from each solver's per-iteration callback.
+   until an iterate is within 1e-6 (relative) of the best objective any solver found
+   with a violation below 1e-6, read from each solver's per-iteration callback (the
+   best of two runs each), for
+   every inner solver of lowdim's (the Newton ones use exact Hessian-vector products of
+   the augmented Lagrangian, which IPOPT's limited-memory mode does not have).
 
 The problem (generic, not motion): ``x`` holds a cubic B-spline's 50 control points in
 10 dimensions (500 unknowns), sampled at 100 frames ``q_t``. Nonlinear least squares
@@ -50,6 +54,7 @@ Array = NDArray[np.float64]
 CONTROL_POINTS, DIMS, FRAMES = 50, 10, 100
 EQ_PER_FRAME, INEQ_PER_FRAME = 2, 8
 BATCHES = (1, 4, 16, 32)
+BATCHED_SOLVERS = ("lbfgs", "newton-cg")
 IPOPT_PROBLEMS = 3
 REPEATS = 2
 TOLERANCE = 1e-6
@@ -196,8 +201,10 @@ def timed(
 
 @dataclass(frozen=True)
 class BatchRow:
-    """The first ``B`` problems batched against the same solved one after another."""
+    """The first ``B`` problems batched against the same solved one after another, by
+    one inner solver."""
 
+    inner_solver: str
     B: int
     sequential_s: float
     batched_s: float
@@ -223,9 +230,9 @@ def bench_options(tolerance: float) -> OptimizerOptions:
     )
 
 
-def batching_table(problems: SplineProblems) -> list[BatchRow]:
+def batching_table(problems: SplineProblems, inner_solver: str) -> list[BatchRow]:
     """Sequential and batched wall times for the first B problems."""
-    settings = bench_options(TOLERANCE)
+    settings = replace(bench_options(TOLERANCE), inner_solver=inner_solver)
     singles, seconds = [], []
     for b in range(max(BATCHES)):
         result, wall = timed(problems.take(slice(b, b + 1)), settings)
@@ -239,6 +246,7 @@ def batching_table(problems: SplineProblems) -> list[BatchRow]:
         x_single = torch.cat([r.x for r in singles[:B]])
         rows.append(
             BatchRow(
+                inner_solver=inner_solver,
                 B=B,
                 sequential_s=sequential,
                 batched_s=wall,
@@ -398,21 +406,32 @@ class IpoptRow:
     ratio: float | None
 
 
+def best_time_to_target(traces: list[Trace], best: float) -> float | None:
+    """The shortest time to the target over repeated runs of one deterministic solve
+    (the runs differ only in the machine's load)."""
+    times = [t for t in (time_to_target(trace, best) for trace in traces) if t is not None]
+    return min(times) if times else None
+
+
 def ipopt_table(problems: SplineProblems) -> list[IpoptRow]:
-    """Each problem by IPOPT and by lowdim with each inner solver; the target is the
-    best objective any of them reached feasibly."""
+    """Each problem by IPOPT and by lowdim with each inner solver, ``REPEATS`` runs of
+    each; the target is the best objective any of them reached feasibly."""
     rows = []
     for b in range(IPOPT_PROBLEMS):
         problem = problems.take(slice(b, b + 1))
-        ours = {inner: lowdim_trace(problem, inner) for inner in INNER_SOLVERS}
-        theirs, f_ipopt, v_ipopt, status = ipopt_trace(problem)
+        ours = {
+            inner: [lowdim_trace(problem, inner) for _ in range(REPEATS)] for inner in INNER_SOLVERS
+        }
+        ipopt_runs = [ipopt_trace(problem) for _ in range(REPEATS)]
+        _, f_ipopt, v_ipopt, status = ipopt_runs[0]
         candidates = [
-            (float(result.fun[0]), float(result.max_violation[0])) for _, result in ours.values()
+            (float(runs[0][1].fun[0]), float(runs[0][1].max_violation[0])) for runs in ours.values()
         ] + [(f_ipopt, v_ipopt)]
         best = min(f for f, v in candidates if v <= TOLERANCE)
-        t_theirs = time_to_target(theirs, best)
-        for inner, (trace, result) in ours.items():
-            t_ours = time_to_target(trace, best)
+        t_theirs = best_time_to_target([run[0] for run in ipopt_runs], best)
+        for inner, runs in ours.items():
+            t_ours = best_time_to_target([trace for trace, _ in runs], best)
+            trace, result = runs[0]
             rows.append(
                 IpoptRow(
                     problem=b,
@@ -422,7 +441,7 @@ def ipopt_table(problems: SplineProblems) -> list[IpoptRow]:
                     ipopt_final_objective=f_ipopt,
                     ipopt_status=status,
                     lowdim_iterations=len(trace.seconds),
-                    ipopt_iterations=len(theirs.seconds),
+                    ipopt_iterations=len(ipopt_runs[0][0].seconds),
                     lowdim_s=t_ours,
                     ipopt_s=t_theirs,
                     ratio=None if t_ours is None or t_theirs is None else t_ours / t_theirs,
@@ -437,6 +456,7 @@ def seconds(value: float | None) -> str:
 
 def print_tables(batching: list[BatchRow], against: list[IpoptRow]) -> None:
     header = (
+        "inner",
         "B",
         "sequential s",
         "batched s",
@@ -447,9 +467,10 @@ def print_tables(batching: list[BatchRow], against: list[IpoptRow]) -> None:
         "converged",
         "max |dx|",
     )
-    print("".join(f"{h:>13}" for h in header))
+    print("".join(f"{h:>16}" for h in header))
     for row in batching:
         cells = (
+            row.inner_solver,
             str(row.B),
             seconds(row.sequential_s),
             seconds(row.batched_s),
@@ -460,7 +481,7 @@ def print_tables(batching: list[BatchRow], against: list[IpoptRow]) -> None:
             f"{row.converged}/{row.B}",
             f"{row.max_abs_x_difference_vs_sequential:.1e}",
         )
-        print("".join(f"{c:>13}" for c in cells))
+        print("".join(f"{c:>16}" for c in cells))
     columns = (
         "problem",
         "inner",
@@ -471,7 +492,7 @@ def print_tables(batching: list[BatchRow], against: list[IpoptRow]) -> None:
         "IPOPT its",
         "best f",
     )
-    print("\n" + "".join(f"{h:>13}" for h in columns))
+    print("\n" + "".join(f"{h:>16}" for h in columns))
     for r in against:
         values = (
             str(r.problem),
@@ -483,12 +504,12 @@ def print_tables(batching: list[BatchRow], against: list[IpoptRow]) -> None:
             str(r.ipopt_iterations),
             f"{r.best_objective:.6f}",
         )
-        print("".join(f"{c:>13}" for c in values))
-    largest = batching[-1]
+        print("".join(f"{c:>16}" for c in values))
+    largest = max(batching, key=lambda row: (row.B, row.inner_solver == "lbfgs"))
     per_problem = {r.problem: r.ipopt_s for r in against}
     ipopt_times = [t for t in per_problem.values() if t is not None]
     print(
-        f"\nlowdim batched (B = {largest.B}, own 1e-6 tolerances): "
+        f"\nlowdim batched (B = {largest.B}, {largest.inner_solver}, own 1e-6 tolerances): "
         f"{largest.batched_s / largest.B:.2f} s per problem; IPOPT to the target: "
         f"{sum(ipopt_times) / max(1, len(ipopt_times)):.2f} s per problem (mean of the above)"
     )
@@ -498,7 +519,7 @@ def main() -> None:
     torch.set_num_threads(1)
     problems = make_problems(max(BATCHES))
     solve(problems.take(slice(0, 1)), OptimizerOptions(max_iterations=5))  # warm-up imports
-    batching = batching_table(problems)
+    batching = [row for inner in BATCHED_SOLVERS for row in batching_table(problems, inner)]
     against = ipopt_table(problems)
     print_tables(batching, against)
     result = {

@@ -7,6 +7,7 @@ facing +Z. Validation errors name the field and the reason.
 
 from __future__ import annotations
 
+import math
 from typing import Literal, Self
 
 from pydantic import BaseModel, ConfigDict, Field, model_validator
@@ -90,6 +91,32 @@ class KeyPose(PoseRef):
     """A pose the motion must pass through at a given time."""
 
     time: float = Field(ge=0, le=60, description="seconds from the start of the motion")
+
+
+class Obstacle(_Model):
+    """A box standing on the ground that the body must stay out of (a step-over)."""
+
+    center: tuple[float, float] = Field(description="(x, z) metres of the box's centre")
+    size: tuple[float, float] = Field(
+        description="(width, depth) metres along the box's own x and z axes"
+    )
+    height: float = Field(gt=0, le=2.0, description="metres above the ground")
+    yaw_deg: float = Field(default=0.0, ge=-360, le=360, description="turn about +Y")
+
+    @model_validator(mode="after")
+    def _check(self) -> Self:
+        if not all(0 < extent <= 10 for extent in self.size):
+            raise ValueError(f"size must be two lengths in (0, 10] m, got {list(self.size)}")
+        return self
+
+    def covers(self, x: float, z: float) -> bool:
+        """Whether the ground point ``(x, z)`` lies in the box's footprint."""
+        angle = math.radians(self.yaw_deg)
+        dx, dz = x - self.center[0], z - self.center[1]
+        # The world offset in the box's axes (the inverse of its yaw).
+        local_x = math.cos(angle) * dx - math.sin(angle) * dz
+        local_z = math.sin(angle) * dx + math.cos(angle) * dz
+        return abs(local_x) <= 0.5 * self.size[0] and abs(local_z) <= 0.5 * self.size[1]
 
 
 class Character(_Model):
@@ -178,6 +205,12 @@ class SolverOptions(_Model):
     max_cg_iterations: int = Field(
         default=20, ge=1, le=1000, description="conjugate-gradient steps per Newton step"
     )
+    obstacle_clearance_m: float = Field(
+        default=0.03,
+        ge=0,
+        le=0.5,
+        description="how far the legs' points stay outside every obstacle",
+    )
     two_stages: bool = Field(default=True, description="first without torque and force constraints")
     stage1_ground_forces: bool = Field(
         default=False,
@@ -203,6 +236,7 @@ class JobSpec(_Model):
     end_pose: PoseRef
     key_poses: list[KeyPose] = Field(default_factory=list, max_length=32)
     controls: Controls = Field(default_factory=Controls)
+    obstacles: list[Obstacle] = Field(default_factory=list, max_length=16)
     weights: Weights = Field(default_factory=Weights)
     solver: SolverOptions = Field(default_factory=SolverOptions)
     output_fps: float = Field(default=120.0, gt=0, le=480)
@@ -230,4 +264,12 @@ class JobSpec(_Model):
                 )
         if self.controls.jump_height_m is not None and not any(p.is_flight for p in self.phases):
             raise ValueError("controls.jump_height_m needs a flight phase")
+        for i, phase in enumerate(self.phases):
+            for j, contact in enumerate(phase.contacts):
+                for k, obstacle in enumerate(self.obstacles):
+                    if contact.position is not None and obstacle.covers(*contact.position):
+                        raise ValueError(
+                            f"phases[{i}].contacts[{j}] at {list(contact.position)} stands "
+                            f"on obstacles[{k}]; contact targets are on the ground"
+                        )
         return self

@@ -158,8 +158,8 @@ def check_command(
     Flight: residual force and torque (centre-of-mass acceleration against
     gravity, angular-momentum drift), % of body weight. Stance: friction ratio,
     pulling and centre-of-pressure margin of the ground force. Foot sliding,
-    penetration of the ground y = 0, joint torques against adult limits,
-    start, end and key pose errors.
+    penetration of the ground y = 0 and of the spec's obstacles, joint torques against
+    adult limits, start, end and key pose errors.
 
     Exit code 0: every metric within its limit; 1: a limit is broken; 2: bad input.
 

@@ -40,6 +40,7 @@ from solver.ground import (
 )
 from solver.limits import JointRole, TorqueLimits, torque_limits
 from solver.motion import Motion
+from solver.obstacles import obstacle_boxes
 from solver.pca import channel_name, nearest_branch, select_channels
 from solver.skeleton import FloatArray, Skeleton
 from solver.sketch import sketch_clip
@@ -127,6 +128,12 @@ class CheckReport:
             CheckRow("COP margin", v.cop_margin_m * 100, t.cop_margin_m * 100, "cm", False),
             CheckRow("foot sliding", v.sliding_mm, t.sliding_mm, "mm"),
             CheckRow("ground penetration", v.penetration_mm, t.penetration_mm, "mm"),
+            CheckRow(
+                "obstacle penetration",
+                v.obstacle_penetration_mm,
+                t.obstacle_penetration_mm,
+                "mm",
+            ),
             CheckRow(
                 "body clearance", v.body_clearance_m * 100, t.body_clearance_m * 100, "cm", False
             ),
@@ -366,7 +373,13 @@ def check_motion(
     schedule = spec_schedule(spec, motion.num_frames, motion.frame_time)
     start, end, keys = spec_pose_errors(motion, spec, db)
     validity = validity_metrics(
-        motion, body, schedule, ground=0.0, cutoff_hz=cutoff_hz, guard_s=guard_s
+        motion,
+        body,
+        schedule,
+        ground=0.0,
+        cutoff_hz=cutoff_hz,
+        guard_s=guard_s,
+        obstacles=obstacle_boxes(spec.obstacles),
     )
     peak = _torque_check(motion, body, schedule, cutoff_hz)
     failures = validity.failures(limits)

@@ -27,6 +27,7 @@ from torch import Tensor
 from solver.dynamics import InverseDynamicsResult, dynamics_layout, momentum
 from solver.ground import HEEL, above_feet, heel_lift_support
 from solver.objective import G, StanceGround, actuated_torques, stance_ground
+from solver.obstacles import leg_points, obstacle_boxes, signed_distance
 from solver.problem import (
     Problem,
     Trajectory,
@@ -261,6 +262,21 @@ def swing_foot_constraints(
     return values, ["swing_foot"] * values.shape[1]
 
 
+def obstacle_constraints(
+    problem: Problem, dynamics: InverseDynamicsResult
+) -> tuple[Tensor, list[str]]:
+    """``clearance - distance <= 0`` (m) for the legs' points (:func:`solver.obstacles.
+    leg_points`) and every obstacle at every sample: the legs step over the boxes."""
+    obstacles = problem.spec.obstacles
+    k = dynamics.kinematics
+    if not obstacles:
+        return k.origin[:, :, 0, 0][:, :0], []
+    boxes = obstacle_boxes(obstacles, k.origin.dtype)
+    points = leg_points(problem.skeleton, problem.feet, k.joints, k.rotation, k.origin)
+    gap = problem.spec.solver.obstacle_clearance_m - signed_distance(points, boxes)
+    return gap.flatten(1), ["obstacle"] * gap[0].numel()
+
+
 def reach_constraints(motion: Trajectory) -> tuple[Tensor, list[str]]:
     flat = motion.reach_excess.flatten(1)
     return flat, ["contact_reach"] * flat.shape[1]
@@ -331,6 +347,7 @@ def constraints(
         clock_rate_constraints(problem, motion),
         pitch_sign_constraints(problem, motion),
         swing_foot_constraints(problem, dynamics),
+        obstacle_constraints(problem, dynamics),
     ]
     early_ground = problem.spec.solver.stage1_ground_forces
     if stage == 2 or early_ground:

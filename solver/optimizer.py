@@ -108,7 +108,7 @@ class OuterIterate:
     penalty: float
 
 
-INNER_SOLVERS = ("lbfgs", "newton-cg")
+INNER_SOLVERS = ("lbfgs", "newton-cg", "gauss-newton-cg")
 
 
 @dataclass(frozen=True)
@@ -804,35 +804,68 @@ def _first_step(memory: CurvatureMemory, d: Tensor) -> Tensor:
     return torch.where(memory.has_pairs, 1.0, 1.0 / torch.where(size > 0, size, 1.0))
 
 
-def _hessian_operator(problem: _Problem, z: Tensor, sub: _Subproblem) -> Callable[[Tensor], Tensor]:
-    """``v -> H v`` with ``H`` the Hessian of every row's scaled augmented Lagrangian at
-    ``z: (B, n)`` (``(B, n) -> (B, n)``): the gradient's graph is kept and each product is
-    one reverse pass through it. Rows do not mix, since the problems are independent."""
+def _hessian_operator(
+    problem: _Problem, z: Tensor, sub: _Subproblem, gauss_newton: bool = False
+) -> Callable[[Tensor], Tensor]:
+    """``v -> H v`` for every row's scaled augmented Lagrangian at ``z: (B, n)``
+    (``(B, n) -> (B, n)``); rows do not mix, since the problems are independent.
+
+    ``H`` is the exact Hessian (one reverse pass through the gradient's graph per
+    product) or, with ``gauss_newton``, ``grad^2 f + rho J_A^T J_A`` over the equalities
+    and the inequalities whose shifted value ``c + mu / rho`` is positive: the penalty's
+    curvature without the constraints' own second derivatives, positive semidefinite
+    where ``f`` is convex (``J v`` by the double reverse pass, since ``J^T u`` is linear
+    in ``u``).
+    """
     with torch.enable_grad():
         z = z.detach().requires_grad_(True)
         f, c_eq, c_ineq = _values(problem, problem.to_x(z))
-        value = augmented_lagrangian(
+        f_s, c_eq_s, c_ineq_s = (
             problem.objective_scale * f,
             problem.eq_scale * c_eq,
             problem.ineq_scale * c_ineq,
-            sub.lam,
-            sub.mu,
-            sub.rho,
         )
-        grad = (
-            torch.autograd.grad(value.sum(), z, create_graph=True, allow_unused=True)[0]
-            if value.requires_grad
-            else None
-        )
+        if gauss_newton:
+            value = f_s
+            c = torch.cat([c_eq_s, c_ineq_s], dim=1)
+            active = torch.cat(
+                [torch.ones_like(c_eq_s), (c_ineq_s + sub.mu / sub.rho[:, None] > 0).to(z.dtype)],
+                dim=1,
+            ).detach()
+            weight = sub.rho[:, None] * active
+        else:
+            value = augmented_lagrangian(f_s, c_eq_s, c_ineq_s, sub.lam, sub.mu, sub.rho)
+        grad = _graph_gradient(value, z)
+        if gauss_newton and c.shape[1] and c.requires_grad:
+            u = torch.zeros_like(c, requires_grad=True)
+            (jtu,) = torch.autograd.grad(c, z, u, create_graph=True, allow_unused=True)
+        else:
+            jtu = None
+
+    def reverse(output: Tensor | None, wrt: Tensor, v: Tensor) -> Tensor:
+        if output is None or not output.requires_grad:
+            return torch.zeros_like(wrt)
+        with torch.enable_grad():
+            (out,) = torch.autograd.grad(output, wrt, v, retain_graph=True, allow_unused=True)
+        return torch.zeros_like(wrt) if out is None else out.detach()
 
     def product(v: Tensor) -> Tensor:
-        if grad is None or not grad.requires_grad:
-            return torch.zeros_like(v)
-        with torch.enable_grad():
-            (hv,) = torch.autograd.grad(grad, z, v, retain_graph=True, allow_unused=True)
-        return torch.zeros_like(v) if hv is None else hv.detach()
+        hv = reverse(grad, z, v)
+        if jtu is not None:
+            jv = reverse(jtu, u, v)
+            hv = hv + reverse(c, z, weight * jv)
+        return hv
 
     return product
+
+
+def _graph_gradient(value: Tensor, z: Tensor) -> Tensor | None:
+    """``d value.sum() / d z`` with its graph kept for second derivatives (None where
+    ``value`` does not depend on ``z``)."""
+    if not value.requires_grad:
+        return None
+    (grad,) = torch.autograd.grad(value.sum(), z, create_graph=True, allow_unused=True)
+    return grad
 
 
 def _truncated_newton_direction(
@@ -844,7 +877,9 @@ def _truncated_newton_direction(
     of batched Hessian-vector products used."""
     z, g = state.z, state.evaluation.grad
     free = ~binding(z, g, problem.lower, problem.upper)
-    product = _hessian_operator(problem, z, state.sub)
+    product = _hessian_operator(
+        problem, z, state.sub, gauss_newton=options.inner_solver == "gauss-newton-cg"
+    )
     count = 0
 
     def counted(v: Tensor) -> Tensor:
@@ -879,7 +914,7 @@ def _begin_iterations(
     theirs)."""
     ev = state.evaluation
     products = 0
-    if options.inner_solver == "newton-cg" and bool(rows.any()):
+    if options.inner_solver != "lbfgs" and bool(rows.any()):
         d, restarted, products = _truncated_newton_direction(problem, state, rows, options)
         # A Newton step has its natural length; a steepest-descent fallback does not.
         first_step = torch.where(restarted, _first_step(state.memory, d), 1.0)

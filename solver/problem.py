@@ -844,7 +844,7 @@ def structure_key(spec: JobSpec) -> str:
     """Specs with one key build problems that differ only in :data:`PER_JOB_FIELDS`
     (foot targets and facing, start and end poses): the character and its mass, the
     basis, the contact schedule with its durations, whether a jump height is asked (its
-    value is per job), weights and solver options but the time limit. (The jump's
+    value is per job), the obstacles, weights and solver options but the time limit. (The jump's
     length and turn are not solver inputs: the contacts and poses carry them.)"""
     structure = {
         "character": spec.character.model_dump(mode="json"),
@@ -855,6 +855,7 @@ def structure_key(spec: JobSpec) -> str:
         ],
         "key_poses": [k.time for k in spec.key_poses],
         "jump_height": spec.controls.jump_height_m is not None,
+        "obstacles": [o.model_dump(mode="json") for o in spec.obstacles],
         "weights": spec.weights.model_dump(mode="json"),
         "solver": spec.solver.model_dump(mode="json", exclude={"time_limit_s"}),
     }

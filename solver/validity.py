@@ -37,6 +37,7 @@ from solver.differences import difference_weights
 from solver.dynamics import (
     GRAVITY,
     InverseDynamicsResult,
+    Kinematics,
     RelativeMotion,
     inverse_dynamics,
     momentum,
@@ -50,6 +51,7 @@ from solver.ground import (
 )
 from solver.kinematics import local_rotations
 from solver.motion import Motion
+from solver.obstacles import Boxes, leg_points, penetration
 from solver.preprocess import unwrap_channels
 from solver.rotation import rotation_rates
 
@@ -105,6 +107,7 @@ class ValidityThresholds:
     cop_margin_m: float = -0.03
     sliding_mm: float = 30.0
     penetration_mm: float = 20.0
+    obstacle_penetration_mm: float = 10.0
     body_clearance_m: float = 0.0
     velocity_jump_mps: float = 0.1
     # Used by solver.check, not by ValidityReport.failures: RMS pose error (degrees) at
@@ -123,7 +126,9 @@ class ValidityReport:
     smallest signed distance of a centre of pressure inside its support polygon
     (negative: outside); sliding_mm: largest horizontal travel in one stance of the
     foot's heel or toe, whichever stays put better;
-    penetration_mm: deepest foot point below the ground; body_clearance_m: height of the
+    penetration_mm: deepest foot point below the ground; obstacle_penetration_mm: deepest
+    point of the legs (:func:`solver.obstacles.leg_points`) or joint centre inside an
+    obstacle (0 without obstacles); body_clearance_m: height of the
     lowest joint centre above the ankles over the ground (a body lying on or through the
     floor has none above it); velocity_jump_mps: largest
     change of the centre of mass's velocity across a contact change (an impulse).
@@ -138,6 +143,7 @@ class ValidityReport:
     penetration_mm: float
     body_clearance_m: float
     velocity_jump_mps: float
+    obstacle_penetration_mm: float = 0.0
 
     def failures(self, limits: ValidityThresholds) -> list[str]:
         """The metrics beyond ``limits``, as sentences."""
@@ -171,6 +177,10 @@ class ValidityReport:
             (
                 self.penetration_mm > limits.penetration_mm,
                 f"a foot sinks {self.penetration_mm:.0f} mm into the ground",
+            ),
+            (
+                self.obstacle_penetration_mm > limits.obstacle_penetration_mm,
+                f"a leg is {self.obstacle_penetration_mm:.0f} mm inside an obstacle",
             ),
             (
                 self.body_clearance_m < limits.body_clearance_m,
@@ -291,8 +301,10 @@ def validity_metrics(
     ground: float = 0.0,
     cutoff_hz: float | None = None,
     guard_s: float = 0.0,
+    obstacles: Boxes | None = None,
 ) -> ValidityReport:
-    """Validity of ``motion`` (SI, true frame rate) for ``body`` under ``schedule``;
+    """Validity of ``motion`` (SI, true frame rate) for ``body`` under ``schedule``
+    among ``obstacles`` (boxes standing on ``y = 0``; none by default);
     ``cutoff_hz`` filters captured motion before differentiating (see
     :func:`frame_derivatives`); ``guard_s`` leaves out flight frames that close to a
     take-off or landing (filtering smears the impacts of captured motion into them)."""
@@ -345,7 +357,18 @@ def validity_metrics(
         body_clearance_m=float(k.origin[:, above_feet(body.skeleton, feet, k.joints), 1].min())
         - ground,
         velocity_jump_mps=velocity_jump(mom.com, schedule, motion.frame_time),
+        obstacle_penetration_mm=_obstacle_penetration(body, k, feet, obstacles) * 1000,
     )
+
+
+def _obstacle_penetration(
+    body: Body, k: Kinematics, feet: tuple[FootGeometry, FootGeometry], obstacles: Boxes | None
+) -> float:
+    """Metres: the deepest of the legs' points and the joint centres inside a box."""
+    if obstacles is None or obstacles.count == 0:
+        return 0.0
+    legs = leg_points(body.skeleton, feet, k.joints, k.rotation, k.origin)
+    return float(penetration(torch.cat((legs, k.origin), dim=-2), obstacles))
 
 
 def velocity_jump(com: Tensor, schedule: ContactSchedule, frame_time: float) -> float:
