@@ -35,7 +35,7 @@ from solver.kinematics import end_site_positions, forward_kinematics
 from solver.motion import Motion
 from solver.skeleton import Skeleton
 
-INDEX_VERSION = 1
+INDEX_VERSION = 2
 CMU_ASF_UNIT = 0.0254 / 0.45  # metres per CMU ASF length unit ("length 0.45", inches)
 ASSUMED_STANDING_HEIGHT = 1.70  # metres, to guess the unit of an unknown skeleton
 
@@ -45,7 +45,8 @@ class Convention:
     """A skeleton convention of BVH files: how to read their numbers.
 
     name: short id; marker_joints: joint names that identify it; length_unit: metres per
-    file unit; tpose_first_frame: frame 1 is a reference pose, not motion.
+    file unit; tpose_first_frame: frame 1 is a reference pose, not motion;
+    blend_in_frames: the frames after it that the converter blends in from that pose.
     """
 
     name: str
@@ -53,6 +54,7 @@ class Convention:
     marker_joints: frozenset[str]
     length_unit: float
     tpose_first_frame: bool
+    blend_in_frames: int = 0
 
 
 CONVENTIONS: tuple[Convention, ...] = (
@@ -64,6 +66,11 @@ CONVENTIONS: tuple[Convention, ...] = (
         # (the converter rescaled root translation per subject).
         0.01,
         True,
+        # Measured on all 32 clips: the 4 frames after the T-pose move some joint by
+        # 0.37-0.56, 0.31-0.66, 0.20-0.34 and 0.09-0.15 rad per frame (a blend from the
+        # T-pose; the clips' median step is 0.015-0.09 rad), and the feet rise 5-10 cm
+        # through them: a start pose taken there stood in the ground.
+        blend_in_frames=4,
     ),
     Convention(
         "cmu-asf-bvh",
@@ -133,7 +140,7 @@ class ClipRecord:
     """One indexed clip, after the database's corrections.
 
     path: relative to the database root (POSIX); frames: motion frames (a T-pose frame
-    excluded); fps and duration: true rate and seconds; contacts: detected phases.
+    and the frames blended in from it excluded); fps and duration: true rate and seconds; contacts: detected phases.
     """
 
     id: str
@@ -397,8 +404,8 @@ def load_corrected(
     path: Path, clip_id: str, length_units: Mapping[str, float] | None = None
 ) -> CorrectedClip:
     """Read a BVH (or AMC, :func:`load_amc`) file and apply what is known of its
-    convention and clip id: SI lengths, T-pose frame dropped, known frame-rate errors
-    fixed."""
+    convention and clip id: SI lengths, T-pose frame and the frames blended in from it
+    dropped, known frame-rate errors fixed."""
     if path.suffix.lower() == ".amc":
         return load_amc(path, clip_id)
     raw = read_bvh(path)
@@ -412,6 +419,10 @@ def load_corrected(
     motion = raw.with_length_unit(unit)
     if convention is not None and convention.tpose_first_frame and motion.num_frames > 1:
         motion = motion.slice_frames(1)
+    blend = 0 if convention is None else convention.blend_in_frames
+    if blend and motion.num_frames > blend + 2:
+        motion = motion.slice_frames(blend)
+        notes.append(f"first {blend} frames after the T-pose dropped: blended in from it")
     correction = CLIP_CORRECTIONS.get(clip_id)
     if correction is not None:
         motion = motion.replace(frame_time=1.0 / correction.fps)

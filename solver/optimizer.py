@@ -181,7 +181,7 @@ class OptimizerOptions:
     wolfe_c2: float = 0.9
     max_line_search_evaluations: int = 20
     inner_solver: str = "lbfgs"
-    max_cg_iterations: int = 50
+    max_cg_iterations: int = 20
     dtype: torch.dtype = torch.float64
     record_history: bool = False
     should_stop: Callable[[], bool | Tensor] | None = field(default=None, compare=False)

@@ -47,10 +47,37 @@ def test_behaviour_labels_come_from_the_manifest(db: MotionDatabase) -> None:
 def test_tpose_frame_is_dropped_for_the_daz_convention(db: MotionDatabase, mocap_dir: Path) -> None:
     record = db.get("13_11")
     assert record.convention == "cgspeed-daz"
-    assert record.header_frames == 416 and record.frames == 415 and record.tpose_dropped
+    assert record.header_frames == 416 and record.frames == 411 and record.tpose_dropped
     raw = read_bvh(mocap_dir / record.path, length_unit=0.01)
-    np.testing.assert_array_equal(db.load("13_11").channels, raw.channels[1:])
+    np.testing.assert_array_equal(db.load("13_11").channels, raw.channels[5:])
+    assert any("blended in" in note for note in record.corrections)
     assert not db.get("91_46").tpose_dropped
+
+
+def rotation_steps(channels: np.ndarray, position_columns: set[int]) -> np.ndarray:
+    """``(T - 1,)`` radians: the largest change of any rotation channel per frame (a
+    wrap by 2 pi is no change)."""
+    rotations = [i for i in range(channels.shape[1]) if i not in position_columns]
+    step = np.diff(channels[:, rotations], axis=0)
+    return np.abs((step + np.pi) % (2 * np.pi) - np.pi).max(axis=1)
+
+
+def test_the_frames_blended_in_from_the_tpose_are_dropped(
+    db: MotionDatabase, mocap_dir: Path
+) -> None:
+    """Every DAZ clip's file starts with a blend from its T-pose over 4 frames (each joint
+    step several times the clip's typical one); what the database serves starts after
+    it, as calm as the clip's middle."""
+    daz = [r for r in db.index() if r.convention == "cgspeed-daz"]
+    assert len(daz) >= 30
+    for record in daz:
+        raw = read_bvh(mocap_dir / record.path, length_unit=record.length_unit)
+        columns = set(raw.skeleton.position_channel_indices(0).values())
+        file_steps = rotation_steps(raw.channels[1:], columns)
+        typical = float(np.median(file_steps))
+        assert (file_steps[:3] > 3 * typical).all(), record.id
+        served = rotation_steps(db.load(record.id).channels, columns)
+        assert served[0] < 3 * typical, (record.id, served[:3], typical)
 
 
 def test_16_01_runs_at_120_fps(db: MotionDatabase) -> None:

@@ -22,8 +22,10 @@ def db(mocap_dir, tmp_path_factory) -> MotionDatabase:
 
 @pytest.fixture(scope="module")
 def run(db: MotionDatabase) -> JobSpec:
-    """CMU 09_02 sketched: it starts and ends in the air."""
-    spec = spec_from_clip(db.load("09_02"), db.get("09_02"), BasisChoice(clips=["09_01"]), "09_02")
+    """CMU 09_02 from its first lift-off (frame 10) sketched: it starts and ends in the
+    air."""
+    airborne = db.load("09_02").slice_frames(10)
+    spec = spec_from_clip(airborne, db.get("09_02"), BasisChoice(clips=["09_01"]), "09_02")
     return spec.model_copy(
         update={"solver": spec.solver.model_copy(update={"sample_fps": 30.0, "control_points": 10})}
     )

@@ -178,4 +178,3 @@ def test_the_check_finds_a_leg_inside_an_obstacle(db: MotionDatabase, jump_spec:
     assert blocked.validity.obstacle_penetration_mm > 50.0
     assert any("inside an obstacle" in failure for failure in blocked.failures)
     assert any(row.metric == "obstacle penetration" for row in blocked.rows())
-
