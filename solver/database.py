@@ -140,7 +140,8 @@ class ClipRecord:
     """One indexed clip, after the database's corrections.
 
     path: relative to the database root (POSIX); frames: motion frames (a T-pose frame
-    and the frames blended in from it excluded); fps and duration: true rate and seconds; contacts: detected phases.
+    and the frames blended in from it excluded); fps and duration: true rate and
+    seconds; contacts: detected phases.
     """
 
     id: str
