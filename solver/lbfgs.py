@@ -184,16 +184,29 @@ def projected_direction(
     """A descent direction along the projection arc for every problem.
 
     Returns ``d: (B, n)`` and ``restarted: (B,)`` bool. ``d = -H g`` on the free variables
-    (binding ones frozen), with components that would leave the box at once set to zero.
-    Where that is not a descent direction (the masked L-BFGS matrix can lose it), the
-    problem restarts with the scaled steepest descent ``-H_0 g`` on the free variables;
-    its memory should then be forgotten.
+    (binding ones frozen), kept in the box by :func:`descent_in_box`.
     """
     free = ~binding(z, g, lower, upper)
-    g_free = g * free
-    d = -inverse_hessian_product(memory, g_free, free) * free
+    d = -inverse_hessian_product(memory, g * free, free) * free
+    return descent_in_box(memory, d, z, g, free, lower, upper)
+
+
+def descent_in_box(
+    memory: CurvatureMemory,
+    d: Tensor,
+    z: Tensor,
+    g: Tensor,
+    free: Tensor,
+    lower: Tensor,
+    upper: Tensor,
+) -> tuple[Tensor, Tensor]:
+    """``d: (B, n)`` with components that would leave the box at once set to zero, and
+    ``restarted: (B,)``: where that is not a descent direction (a masked quasi-Newton or
+    truncated-Newton direction can lose it), the scaled steepest descent ``-H_0 g`` on
+    the ``free`` variables instead; the problem's memory should then be forgotten."""
     leaving = ((z <= lower) & (d < 0)) | ((z >= upper) & (d > 0))
     d = torch.where(leaving, 0.0, d)
+    g_free = g * free
     slope = (g * d).sum(-1)
     size = torch.linalg.vector_norm(g_free, dim=-1) * torch.linalg.vector_norm(d, dim=-1)
     restarted = ~(slope < -1e-12 * size)

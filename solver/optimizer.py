@@ -30,7 +30,7 @@ import time
 from collections.abc import Callable
 from dataclasses import dataclass, field, fields, is_dataclass, replace
 from enum import StrEnum
-from typing import TypeVar
+from typing import Literal, TypeVar
 
 import torch
 from torch import Tensor
@@ -42,9 +42,9 @@ from solver.lbfgs import (
     WolfeOptions,
     advance_line_search,
     binding,
+    descent_in_box,
     empty_memory,
     forget,
-    initial_scaling,
     inverse_hessian,
     project,
     projected_direction,
@@ -108,7 +108,8 @@ class OuterIterate:
     penalty: float
 
 
-INNER_SOLVERS = ("lbfgs", "newton-cg", "gauss-newton-cg")
+InnerSolver = Literal["lbfgs", "newton-cg", "gauss-newton-cg"]
+INNER_SOLVERS: tuple[InnerSolver, ...] = ("lbfgs", "newton-cg", "gauss-newton-cg")
 
 
 @dataclass(frozen=True)
@@ -144,10 +145,12 @@ class OptimizerOptions:
     ``z = x / variable_scale``.
 
     Inner solver: ``inner_solver`` "lbfgs" (projected L-BFGS, one gradient per trial
-    point) or "newton-cg" (truncated Newton: conjugate gradients on exact Hessian-vector
+    point), "newton-cg" (truncated Newton: conjugate gradients on exact Hessian-vector
     products of the augmented Lagrangian, by a second reverse pass through the gradient,
     at most ``max_cg_iterations`` per step, preconditioned by the L-BFGS pairs;
-    :mod:`solver.newton`); ``memory`` L-BFGS pairs; strong Wolfe constants ``wolfe_c1``,
+    :mod:`solver.newton`) or "gauss-newton-cg" (the same on ``grad^2 f + rho J_A^T J_A``,
+    the constraints' second derivatives left out); ``memory`` L-BFGS pairs (the Newton
+    solvers' preconditioner); strong Wolfe constants ``wolfe_c1``,
     ``wolfe_c2``; ``max_line_search_evaluations`` per line search.
 
     ``dtype``: float64 or float32. ``record_history``: keep one :class:`OuterIterate` per
@@ -180,7 +183,7 @@ class OptimizerOptions:
     wolfe_c1: float = 1e-4
     wolfe_c2: float = 0.9
     max_line_search_evaluations: int = 20
-    inner_solver: str = "lbfgs"
+    inner_solver: InnerSolver = "lbfgs"
     max_cg_iterations: int = 20
     dtype: torch.dtype = torch.float64
     record_history: bool = False
@@ -257,7 +260,7 @@ class MinimizeResult:
     ``(B,)`` projected gradient of the scaled Lagrangian at the last subproblem's end;
     penalty: ``(B,)`` on the scaled problem; objective_scale: ``(B,)`` the factor ``f``
     was scaled by; evaluations: batched function evaluations; hessian_products: batched
-    Hessian-vector products (``newton-cg``); wall_time: seconds;
+    Hessian-vector products (the Newton inner solvers); wall_time: seconds;
     history: per problem, one :class:`OuterIterate` per subproblem when requested.
     """
 
@@ -895,14 +898,7 @@ def _truncated_newton_direction(
         options.max_cg_iterations,
         rows,
     )
-    d = newton.d
-    leaving = ((z <= problem.lower) & (d < 0)) | ((z >= problem.upper) & (d > 0))
-    d = torch.where(leaving, 0.0, d)
-    g_free = g * free
-    slope = (g * d).sum(-1)
-    size = torch.linalg.vector_norm(g_free, dim=-1) * torch.linalg.vector_norm(d, dim=-1)
-    restarted = ~(slope < -1e-12 * size)
-    d = torch.where(restarted[:, None], -initial_scaling(state.memory)[:, None] * g_free, d)
+    d, restarted = descent_in_box(state.memory, newton.d, z, g, free, problem.lower, problem.upper)
     return d, restarted, count
 
 
