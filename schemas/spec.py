@@ -197,10 +197,10 @@ class SolverOptions(_Model):
         le=1,
         description="projected gradient of the scaled Lagrangian accepted as stationary",
     )
-    inner_solver: Literal["lbfgs", "newton-cg"] = Field(
+    inner_solver: Literal["lbfgs", "newton-cg", "gauss-newton-cg"] = Field(
         default="lbfgs",
-        description="subproblem solver: projected L-BFGS, or truncated Newton on exact "
-        "Hessian-vector products",
+        description="subproblem solver: projected L-BFGS, truncated Newton on exact "
+        "Hessian-vector products, or on their Gauss-Newton part (solver.minimize)",
     )
     max_cg_iterations: int = Field(
         default=20, ge=1, le=1000, description="conjugate-gradient steps per Newton step"
