@@ -29,4 +29,5 @@ def test_example_builds(path: Path, db: MotionDatabase) -> None:
     spec = JobSpec.model_validate(json.loads(path.read_text(encoding="utf-8")))
     problem = build_problem(db, spec)
     assert spec.character.clip not in problem.basis.clips
-    assert problem.flights >= 1 and problem.num_unknowns == problem.initial.numel()
+    assert problem.num_unknowns == problem.initial.numel()
+    assert problem.flights == sum(phase.is_flight for phase in spec.phases)
