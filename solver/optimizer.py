@@ -59,6 +59,8 @@ BatchFunction = Callable[[Tensor], Tensor]
 _T = TypeVar("_T")
 # (fun, eq, ineq) for some of the batch's problems: see minimize's ``restrict``.
 Restriction = Callable[[Tensor], tuple[BatchFunction, BatchFunction | None, BatchFunction | None]]
+# The scaled problem of some of the state's rows (indices), through ``restrict``.
+_Part = Callable[[Tensor], "_Problem"]
 
 
 class Status(StrEnum):
@@ -872,38 +874,62 @@ def _graph_gradient(value: Tensor, z: Tensor) -> Tensor | None:
 
 
 def _truncated_newton_direction(
-    problem: _Problem, state: _State, rows: Tensor, options: OptimizerOptions
+    problem: _Problem,
+    state: _State,
+    rows: Tensor,
+    options: OptimizerOptions,
+    part: _Part | None = None,
 ) -> tuple[Tensor, Tensor, int]:
     """The truncated-Newton direction of the rows in ``rows: (B,)`` on their free
     variables, components that would leave the box at once set to zero: ``d: (B, n)``,
     ``restarted: (B,)`` (no descent: the scaled steepest descent instead) and the number
-    of batched Hessian-vector products used."""
+    of batched Hessian-vector products used. With ``part`` (the problem of some rows),
+    the Hessian products differentiate those rows alone, so that the problems in a line
+    search cost nothing."""
     z, g = state.z, state.evaluation.grad
     free = ~binding(z, g, problem.lower, problem.upper)
-    product = _hessian_operator(
-        problem, z, state.sub, gauss_newton=options.inner_solver == "gauss-newton-cg"
-    )
+    gauss_newton = options.inner_solver == "gauss-newton-cg"
     count = 0
 
-    def counted(v: Tensor) -> Tensor:
-        nonlocal count
-        count += 1
-        return product(v)
+    def counted(product: Callable[[Tensor], Tensor]) -> Callable[[Tensor], Tensor]:
+        def call(v: Tensor) -> Tensor:
+            nonlocal count
+            count += 1
+            return product(v)
 
-    newton = newton_direction(
-        counted,
-        g,
-        free,
-        inverse_hessian(state.memory, free),
-        options.max_cg_iterations,
-        rows,
-    )
-    d, restarted = descent_in_box(state.memory, newton.d, z, g, free, problem.lower, problem.upper)
+        return call
+
+    if part is not None and not bool(rows.all()):
+        keep = rows.nonzero().flatten()
+        product = _hessian_operator(part(keep), z[keep], _rows_of(state.sub, keep), gauss_newton)
+        newton = newton_direction(
+            counted(product),
+            g[keep],
+            free[keep],
+            inverse_hessian(_rows_of(state.memory, keep), free[keep]),
+            options.max_cg_iterations,
+        )
+        d = torch.zeros_like(z).index_put((keep,), newton.d)
+    else:
+        product = _hessian_operator(problem, z, state.sub, gauss_newton)
+        d = newton_direction(
+            counted(product),
+            g,
+            free,
+            inverse_hessian(state.memory, free),
+            options.max_cg_iterations,
+            rows,
+        ).d
+    d, restarted = descent_in_box(state.memory, d, z, g, free, problem.lower, problem.upper)
     return d, restarted, count
 
 
 def _begin_iterations(
-    problem: _Problem, state: _State, rows: Tensor, options: OptimizerOptions
+    problem: _Problem,
+    state: _State,
+    rows: Tensor,
+    options: OptimizerOptions,
+    part: _Part | None = None,
 ) -> _State:
     """Start an inner iteration for the problems in ``rows: (B,)``: the projected L-BFGS
     or truncated-Newton direction and a line search along it (the other rows keep
@@ -911,7 +937,7 @@ def _begin_iterations(
     ev = state.evaluation
     products = 0
     if options.inner_solver != "lbfgs" and bool(rows.any()):
-        d, restarted, products = _truncated_newton_direction(problem, state, rows, options)
+        d, restarted, products = _truncated_newton_direction(problem, state, rows, options, part)
         # A Newton step has its natural length; a steepest-descent fallback does not.
         first_step = torch.where(restarted, _first_step(state.memory, d), 1.0)
     else:
@@ -999,10 +1025,12 @@ def _next_actions(
     rows: Tensor,
     options: OptimizerOptions,
     history: list[list[OuterIterate]] | None,
+    part: _Part | None = None,
 ) -> _State:
     """Decide what the problems in ``rows: (B,)`` (just evaluated) do next: end their
     subproblem and start the next one (evaluated in the next pass), end with
-    ``max_iterations``, or begin another inner iteration."""
+    ``max_iterations``, or begin another inner iteration (``part``: see
+    :func:`_truncated_newton_direction`)."""
     ready = _subproblem_ready(problem, state, options) & rows
     if bool(ready.any()):
         after = _end_subproblems(problem, state, ready, options)
@@ -1015,7 +1043,7 @@ def _next_actions(
         state,
         status=torch.where(exhausted, _CODES[Status.MAX_ITERATIONS], state.status),
     )
-    return _begin_iterations(problem, state, going_on & ~exhausted, options)
+    return _begin_iterations(problem, state, going_on & ~exhausted, options, part)
 
 
 def _stop_requested(options: OptimizerOptions, batch: int, rows: Tensor) -> Tensor:
@@ -1263,6 +1291,19 @@ def _compacted(
     return part, _rows_of(state, keep), numbers
 
 
+def _part(problem: _Problem, rows: Tensor, restrict: Restriction | None) -> _Part | None:
+    """The problem of some of ``problem``'s rows (indices into ``rows: (k,)``, their
+    numbers in the caller's batch) by ``restrict``; None without one."""
+    if restrict is None:
+        return None
+
+    def part(keep: Tensor) -> _Problem:
+        fun, eq, ineq = restrict(rows[keep])
+        return replace(_rows_of(problem, keep), fun=fun, eq=eq, ineq=ineq)
+
+    return part
+
+
 def minimize(
     fun: BatchFunction,
     x0: Tensor,
@@ -1327,8 +1368,11 @@ def minimize(
     history: list[list[OuterIterate]] | None = (
         [[] for _ in range(B)] if options.record_history else None
     )
-    state = _next_actions(problem, state, state.running, options, history)
-    whole_problem, whole, rows = problem, state, torch.arange(B)
+    whole_problem, rows = problem, torch.arange(B)
+    state = _next_actions(
+        problem, state, state.running, options, history, _part(problem, rows, restrict)
+    )
+    whole = state
     numbers, histories = rows.tolist(), history
     while True:
         state = _apply_limits(state, options, started, B, rows)
@@ -1349,5 +1393,7 @@ def minimize(
         state, done, refreshed = _evaluation_pass(problem, state, options)
         if callback is not None:
             _report(callback, problem, state, done, before, numbers)
-        state = _next_actions(problem, state, done | refreshed, options, histories)
+        state = _next_actions(
+            problem, state, done | refreshed, options, histories, _part(problem, rows, restrict)
+        )
     return _result(whole_problem, _put_rows(whole, state, rows), started, history)
