@@ -27,6 +27,7 @@ from torch import Tensor
 
 from schemas.spec import Obstacle
 from solver.ground import FootGeometry
+from solver.rotation import axis_rotation
 from solver.skeleton import Skeleton
 
 SHIN_FRACTIONS = (1.0 / 3.0, 2.0 / 3.0)  # points between knee (0) and ankle (1)
@@ -55,18 +56,8 @@ def obstacle_boxes(obstacles: Sequence[Obstacle], dtype: torch.dtype = torch.flo
     half = torch.tensor(
         [[0.5 * o.size[0], 0.5 * o.height, 0.5 * o.size[1]] for o in obstacles], dtype=dtype
     ).reshape(-1, 3)
-    rotation = (
-        torch.stack([_yaw(math.radians(o.yaw_deg), dtype) for o in obstacles]).reshape(-1, 3, 3)
-        if obstacles
-        else torch.zeros(0, 3, 3, dtype=dtype)
-    )
-    return Boxes(centre, half, rotation)
-
-
-def _yaw(angle: float, dtype: torch.dtype) -> Tensor:
-    """Rotation about +Y by ``angle`` radians (+Z turns toward +X)."""
-    c, s = math.cos(angle), math.sin(angle)
-    return torch.tensor([[c, 0.0, s], [0.0, 1.0, 0.0], [-s, 0.0, c]], dtype=dtype)
+    yaw = torch.tensor([math.radians(o.yaw_deg) for o in obstacles], dtype=dtype)
+    return Boxes(centre, half, axis_rotation("Y", yaw))
 
 
 def signed_distance(points: Tensor, boxes: Boxes) -> Tensor:
