@@ -113,19 +113,7 @@ def inverse_hessian(
     of the face the iterate is on; pairs without positive curvature there drop out), once
     for all the products of the returned operator.
     """
-    s, y, rho = memory.s, memory.y, memory.rho
-    gamma = initial_scaling(memory)
-    if free is not None and not bool(free.all()):
-        # Rows with every variable free keep their stored pairs bit for bit, so a problem
-        # computes the same whatever the other problems of the batch do.
-        on_face = ~free.all(-1)
-        s, y = s * free, y * free
-        sy = torch.linalg.vecdot(s, y)
-        size = torch.linalg.vector_norm(s, dim=-1) * torch.linalg.vector_norm(y, dim=-1)
-        curved = (rho > 0) & (sy > 1e-10 * size)
-        reduced = torch.where(curved, 1.0 / torch.where(curved, sy, 1.0), 0.0)
-        rho = torch.where(on_face, reduced, rho)
-        gamma = torch.where(on_face, _newest_scaling(y, rho), gamma)
+    s, y, rho, gamma = _restricted(memory, free)
 
     def product(q: Tensor) -> Tensor:
         m = rho.shape[0]
@@ -140,6 +128,98 @@ def inverse_hessian(
         return r
 
     return product
+
+
+def compact_inverse_hessian(
+    memory: CurvatureMemory, free: Tensor | None = None
+) -> Callable[[Tensor], Tensor]:
+    """The operator of :func:`inverse_hessian` in its compact form (Byrd, Nocedal &
+    Schnabel 1994, "Representations of quasi-Newton matrices and their use in limited
+    memory methods", Math. Prog. 63, eq. 2.6):
+    ``H = gamma I + W M W^T`` with ``W = [S, gamma Y]`` ``(B, n, 2m)`` and
+    ``M = [[R^-T (D + gamma Y^T Y) R^-1, -R^-T], [-R^-1, 0]]`` ``(B, 2m, 2m)``, ``R`` the
+    upper triangle of ``S^T Y`` and ``D`` its diagonal. Forming ``M`` costs a few small
+    matrix products once; each product is then two reductions instead of the recursion's
+    ``4m`` vector operations, which pays where one matrix serves many products (a
+    conjugate-gradient solve). Empty or dropped slots have ``s = y = 0`` and
+    a unit diagonal in ``R``, which leaves them out exactly.
+
+    q: ``(B, n)`` -> ``(B, n)``; the same matrix as :func:`inverse_hessian` up to rounding.
+    """
+    s, y, rho, gamma = _restricted(memory, free)
+    stored = (rho > 0).T  # (B, m)
+    S = (s.transpose(0, 1) * stored[..., None]).contiguous()  # (B, m, n)
+    Y = (y.transpose(0, 1) * stored[..., None]).contiguous()
+    sy = _gram(S, Y)  # (B, m, m): s_i . y_j
+    R = torch.triu(sy) + torch.diag_embed((~stored).to(sy.dtype))
+    R_inv = _upper_inverse(R)
+    g = gamma[:, None, None]
+    middle = torch.diag_embed(torch.diagonal(sy, dim1=-2, dim2=-1)) + g * _gram(Y, Y)
+    top_left = _matmul(_matmul(R_inv.transpose(1, 2), middle), R_inv)
+    M = torch.cat(
+        [
+            torch.cat([top_left, -R_inv.transpose(1, 2)], dim=2),
+            torch.cat([-R_inv, torch.zeros_like(R_inv)], dim=2),
+        ],
+        dim=1,
+    )
+    W = torch.cat([S, g * Y], dim=1)  # (B, 2m, n): W^T
+    WM = _matmul(W.transpose(1, 2), M).contiguous()  # (B, n, 2m)
+
+    def product(q: Tensor) -> Tensor:
+        inner = torch.linalg.vecdot(W, q[:, None, :])  # (B, 2m)
+        return torch.addcmul(torch.linalg.vecdot(WM, inner[:, None, :]), gamma[:, None], q)
+
+    return product
+
+
+# The compact form's products are reductions over the last, contiguous dimension only
+# (no batched matrix multiplication, whose kernels may round differently for different
+# batch sizes), so a problem computes the same alone or in any batch, bit for bit.
+def _gram(a: Tensor, b: Tensor) -> Tensor:
+    """``a_i . b_j`` of the rows of ``a (B, m, n)`` and ``b (B, k, n)``: ``(B, m, k)``."""
+    out: Tensor = torch.linalg.vecdot(a[:, :, None, :], b[:, None, :, :])
+    return out
+
+
+def _matmul(a: Tensor, b: Tensor) -> Tensor:
+    """``a @ b`` for ``a (B, m, k)``, ``b (B, k, l)``: ``(B, m, l)``."""
+    return _gram(a, b.transpose(1, 2).contiguous())
+
+
+def _upper_inverse(r: Tensor) -> Tensor:
+    """The inverse of the upper-triangular ``r (B, m, m)`` by back substitution, row by
+    row of the result."""
+    m = r.shape[-1]
+    eye = torch.eye(m, dtype=r.dtype).expand(r.shape[0], m, m)
+    rows: list[Tensor] = [eye[:, 0]] * m
+    for i in reversed(range(m)):
+        row = eye[:, i]
+        for j in range(i + 1, m):
+            row = row - r[:, i, j, None] * rows[j]
+        rows[i] = row / r[:, i, i, None]
+    return torch.stack(rows, dim=1)
+
+
+def _restricted(
+    memory: CurvatureMemory, free: Tensor | None
+) -> tuple[Tensor, Tensor, Tensor, Tensor]:
+    """The pairs ``s, y (m, B, n)``, ``rho (m, B)`` and ``gamma (B,)`` of the quasi-Newton
+    matrix on the ``free: (B, n)`` variables (all of them when None)."""
+    s, y, rho = memory.s, memory.y, memory.rho
+    gamma = initial_scaling(memory)
+    if free is not None and not bool(free.all()):
+        # Rows with every variable free keep their stored pairs bit for bit, so a problem
+        # computes the same whatever the other problems of the batch do.
+        on_face = ~free.all(-1)
+        s, y = s * free, y * free
+        sy = torch.linalg.vecdot(s, y)
+        size = torch.linalg.vector_norm(s, dim=-1) * torch.linalg.vector_norm(y, dim=-1)
+        curved = (rho > 0) & (sy > 1e-10 * size)
+        reduced = torch.where(curved, 1.0 / torch.where(curved, sy, 1.0), 0.0)
+        rho = torch.where(on_face, reduced, rho)
+        gamma = torch.where(on_face, _newest_scaling(y, rho), gamma)
+    return s, y, rho, gamma
 
 
 def inverse_hessian_product(

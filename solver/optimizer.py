@@ -42,10 +42,10 @@ from solver.lbfgs import (
     WolfeOptions,
     advance_line_search,
     binding,
+    compact_inverse_hessian,
     descent_in_box,
     empty_memory,
     forget,
-    inverse_hessian,
     project,
     projected_direction,
     projected_gradient_norm,
@@ -131,7 +131,8 @@ class OptimizerOptions:
     ``10 max(1, |f|) / max(1, |c|^2 / 2)`` clipped to ``[1e-8, 1e8]``, which ties the
     penalty to the objective's offset and made HS 118 five times slower); the penalty is
     multiplied by ``penalty_growth`` where the infeasibility measure did not fall below
-    ``feasibility_decrease`` times its previous value, up to ``max_penalty``; multiplier
+    ``feasibility_decrease`` (see :attr:`required_decrease`) times its previous value, up
+    to ``max_penalty``; multiplier
     estimates are clipped to ``[-multiplier_bound, multiplier_bound]`` (``[0, ...]`` for
     inequalities) before use; subproblem ``k`` is solved to
     ``max(tolerance_stationarity, initial_inner_tolerance * inner_tolerance_decrease^(k-1))``.
@@ -173,7 +174,7 @@ class OptimizerOptions:
     time_limit: float | None = None
     initial_penalty: float | None = 10.0
     penalty_growth: float = 10.0
-    feasibility_decrease: float = 0.5
+    feasibility_decrease: float | None = None
     max_penalty: float = 1e20
     multiplier_bound: float = 1e20
     initial_inner_tolerance: float = 1e-1
@@ -226,7 +227,7 @@ class OptimizerOptions:
         if not self.penalty_growth > 1:
             raise ValueError(f"options.penalty_growth must be > 1, got {self.penalty_growth}")
         for name, value in (
-            ("feasibility_decrease", self.feasibility_decrease),
+            ("feasibility_decrease", self.required_decrease),
             ("inner_tolerance_decrease", self.inner_tolerance_decrease),
         ):
             if not 0 < value < 1:
@@ -246,6 +247,18 @@ class OptimizerOptions:
             raise ValueError(
                 f"options.dtype must be torch.float64 or torch.float32, got {self.dtype}"
             )
+
+    @property
+    def required_decrease(self) -> float:
+        """``feasibility_decrease``, or by default 0.5 for L-BFGS (ALGENCAN's) and 0.25
+        for the Newton solvers: on the optimizer benchmark a Newton solver reached its
+        target 20 % sooner at 0.25 (from a halving of the violation per subproblem with
+        the penalty never raised, to fewer subproblems), while L-BFGS, whose steps
+        suffer from a larger penalty's conditioning, needed up to twice the iterations
+        to converge there."""
+        if self.feasibility_decrease is not None:
+            return self.feasibility_decrease
+        return 0.5 if self.inner_solver == "lbfgs" else 0.25
 
 
 @dataclass(frozen=True)
@@ -739,7 +752,7 @@ def _verdicts(
     grow = (
         ready
         & ~converged
-        & (step.measure > options.feasibility_decrease * state.infeasibility)
+        & (step.measure > options.required_decrease * state.infeasibility)
         & (step.measure > options.tolerance_feasibility)
     )
     progressed = step.violation < 0.99 * state.best_violation
@@ -906,7 +919,7 @@ def _truncated_newton_direction(
             counted(product),
             g[keep],
             free[keep],
-            inverse_hessian(_rows_of(state.memory, keep), free[keep]),
+            compact_inverse_hessian(_rows_of(state.memory, keep), free[keep]),
             options.max_cg_iterations,
         )
         d = torch.zeros_like(z).index_put((keep,), newton.d)
@@ -916,7 +929,7 @@ def _truncated_newton_direction(
             counted(product),
             g,
             free,
-            inverse_hessian(state.memory, free),
+            compact_inverse_hessian(state.memory, free),
             options.max_cg_iterations,
             rows,
         ).d
