@@ -87,11 +87,13 @@ def remember(memory: CurvatureMemory, s: Tensor, y: Tensor, mask: Tensor) -> Cur
         return CurvatureMemory(rolled_s, rolled_y, rolled_rho)
     if not bool(take.any()):
         return memory
-    return CurvatureMemory(
-        s=torch.where(take[:, None], rolled_s, memory.s),
-        y=torch.where(take[:, None], rolled_y, memory.y),
-        rho=torch.where(take, rolled_rho, memory.rho),
-    )
+    # The rolled tensors are new: putting the rows that keep their memory back in place
+    # copies those rows alone (a select over the whole memory read it twice).
+    keep = (~take).nonzero().flatten()
+    rolled_s[:, keep] = memory.s[:, keep]
+    rolled_y[:, keep] = memory.y[:, keep]
+    rolled_rho[:, keep] = memory.rho[:, keep]
+    return CurvatureMemory(rolled_s, rolled_y, rolled_rho)
 
 
 def initial_scaling(memory: CurvatureMemory) -> Tensor:
