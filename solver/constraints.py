@@ -7,10 +7,11 @@ exactly by IK; what IK cannot reach is an inequality), the peak height of the ce
 mass in flight, the centre of mass's velocity continuous at lift-off and touchdown (its
 position is, by construction). Physics: in flight the root's residual torque about the
 centre of mass vanishes (angular momentum is conserved; second stage only); in stance the
-ground force of each foot after the Ko-Badler split pushes, stays in the friction cone, and
-has its centre of pressure inside the foot (from the first stage, or the second with the
-paper's split); and (second stage) every limited joint's torque magnitude stays within
-:mod:`solver.limits`. The body stays above the ground:
+ground force of each foot after the Ko-Badler split pushes and stays in the friction cone,
+and the total centre of pressure lies inside the support polygon of the feet down (the
+aggregate-force constraints of Fang and Pollard 2003, which the paper follows; second
+stage, or both with ``stage1_ground_forces``); and (second stage) every limited joint's
+torque magnitude stays within :mod:`solver.limits`. The body stays above the ground:
 every joint above the ankles keeps its centre :data:`CLEARANCE` above it (without this,
 a long stance sank the pelvis 26 cm through the floor, the legs folded above the feet).
 Forces are scaled by body weight, torques by body weight x 1 m (the limits by
@@ -25,7 +26,14 @@ import torch
 from torch import Tensor
 
 from solver.dynamics import InverseDynamicsResult, dynamics_layout, momentum
-from solver.ground import HEEL, above_feet, heel_lift_support
+from solver.ground import (
+    HEEL,
+    above_feet,
+    heel_lift_support,
+    hull_margins,
+    support_hull,
+    support_points,
+)
 from solver.objective import G, StanceGround, actuated_torques, stance_ground
 from solver.obstacles import leg_points, obstacle_boxes, signed_distance
 from solver.problem import (
@@ -145,68 +153,53 @@ def height_constraint(
 def ground_constraints(
     problem: Problem, dynamics: InverseDynamicsResult, ground: StanceGround
 ) -> tuple[Tensor, list[str]]:
-    """Per stance sample and foot: pushing, friction cone, COP inside the support
-    polygon (4 edges); feet in the air get inactive values (-1)."""
-    k = dynamics.kinematics
+    """Per stance sample: each foot down pushes and stays in the friction cone, and the
+    ground's total centre of pressure lies inside the support polygon, the convex hull
+    of the soles down (:func:`solver.ground.support_hull`: one row per pair of the 8
+    corners, an edge of the hull or inactive); feet in the air and pairs off the hull
+    get inactive values (-1). ``(B, S_stance (4 + 28))``."""
     stance = problem.down.any(-1)
-    rows = [k.joints.index(f.joint) for f in problem.feet]
-    centre, split = ground.centre, ground.wrenches
+    split = ground.wrenches
     weight = problem.body.total_mass * G
     fy = split.force[..., 1] / weight
     ft2 = (split.force[..., [0, 2]] / weight).pow(2).sum(-1)
     mu = problem.spec.solver.friction
-    push = -fy
-    cone = ft2 - mu * mu * fy * fy
-    margins = _edge_margins(
-        problem, k, rows, centre, split.force[..., 1], split.pressure_moment, ground.pitch
-    )
-    margins = margins / weight  # (B, S, 2, 4)
-    inactive = -torch.ones_like(push)
     down = problem.down[None]
-    values = [torch.where(down, push, inactive), torch.where(down, cone, inactive)]
-    values += [torch.where(down, -margins[..., e], inactive) for e in range(4)]
-    stacked = torch.stack(values, dim=-1)[:, stance]  # (B, S_stance, 2, 6)
-    names = ["ground_push", "friction_cone"] + ["cop_in_foot"] * 4
-    return stacked.flatten(1), names * (stacked.shape[1] * 2)
+    inactive = -torch.ones_like(fy)
+    feet = torch.cat(
+        [torch.where(down, -fy, inactive), torch.where(down, ft2 - mu * mu * fy * fy, inactive)],
+        dim=-1,
+    )  # (B, S, 4)
+    points, valid = support_points(_support_corners(problem, dynamics, ground), down)
+    hull = support_hull(points, valid)
+    moment = (
+        split.force[..., 1, None] * ground.centre[..., [0, 2]] + split.pressure_moment[..., [0, 2]]
+    ).sum(-2)
+    margins = hull_margins(hull, moment, split.force[..., 1].sum(-1)) / weight
+    on_hull = hull.on_hull & stance[None, :, None]
+    cop = torch.where(on_hull, -margins, -torch.ones_like(margins))  # (B, S, 28)
+    stacked = torch.cat([feet, cop], dim=-1)[:, stance]
+    names = ["ground_push"] * 2 + ["friction_cone"] * 2 + ["cop_in_support"] * cop.shape[-1]
+    return stacked.flatten(1), names * stacked.shape[1]
 
 
-def _edge_margins(  # type: ignore[no-untyped-def]
-    problem: Problem,
-    k,
-    rows: list[int],
-    centre: Tensor,
-    fy: Tensor,
-    pressure_moment: Tensor,
-    pitch: Tensor,
+def _support_corners(
+    problem: Problem, dynamics: InverseDynamicsResult, ground: StanceGround
 ) -> Tensor:
-    """Each foot's signed distance of its centre of pressure inside each edge of its
-    support polygon times the normal force ``fy (B, S, 2)``, N m ``(B, S, 2, 4)``: linear
-    in the ground wrench (with ``fy >= 0`` the same condition as the centre of pressure
-    inside, without dividing by a force that vanishes at lift-off)."""
+    """World corners ``(B, S, 2, 4, 3)`` of both feet's support polygons at their heel
+    lifts and contact parts."""
+    k = dynamics.kinematics
     out = []
-    for side, (foot, row) in enumerate(zip(problem.feet, rows, strict=True)):
-        # (B, S, 4, 3)
+    for side, foot in enumerate(problem.feet):
+        row = k.joints.index(foot.joint)
         _, local = heel_lift_support(
-            foot, pitch[..., side].to(fy.dtype), problem.contact_part[:, side]
+            foot, ground.pitch[..., side].to(k.origin.dtype), problem.contact_part[:, side]
         )
-        corners = (
+        out.append(
             k.origin[..., row, None, :]
             + (k.rotation[..., row, None, :, :] @ local[..., None])[..., 0]
         )
-        a = corners[..., [0, 2]]
-        b = torch.roll(a, -1, dims=-2)
-        edge = b - a
-        weighted = (
-            fy[..., side, None, None] * (centre[..., side, None, [0, 2]] - a)
-            + pressure_moment[..., side, None, [0, 2]]
-        )
-        cross = edge[..., 0] * weighted[..., 1] - edge[..., 1] * weighted[..., 0]
-        area = (
-            edge[..., 0] * torch.roll(edge, -1, -2)[..., 1]
-            - edge[..., 1] * torch.roll(edge, -1, -2)[..., 0]
-        ).sum(-1, keepdim=True)
-        out.append(torch.sign(area).detach() * cross / edge.norm(dim=-1).clamp_min(1e-9))
-    return torch.stack(out, dim=-2)
+    return torch.stack(out, dim=-3)
 
 
 # The solve holds joint torques to this fraction of their limits: a landing's knee torque

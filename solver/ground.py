@@ -10,6 +10,16 @@ mass, measured on the ground. lowdim does exactly that: foot ``i`` takes the fra
 ``d`` is the horizontal distance from the centre of mass to the foot's support centre;
 each foot's share is then reduced to a force at its centre of pressure plus a moment
 about the vertical, from which the friction ratio follows.
+
+The split serves the joint torques; it is not what decides whether the ground can
+supply the wrench. Two soles pressing on flat ground can produce any total normal
+force whose centre of pressure lies in the convex hull of both soles (the support
+polygon of the contacts, where the zero-moment point must lie), while the split puts
+both feet's centres of pressure at the same offset from their support centres, which
+confines the total centre of pressure to the feet's polygons shifted by the shares: a
+body pushing its weight onto one foot of two would read as tipping out of both.
+:func:`support_hull` and :func:`hull_margins` give the support polygon's edges and the
+centre of pressure's distances inside them.
 """
 
 from __future__ import annotations
@@ -258,3 +268,66 @@ def lifted_support(
         centres.append(x + (R @ centre[..., None])[..., 0])
         corners.append(x[..., None, :] + (R[..., None, :, :] @ polygon[..., None])[..., 0])
     return torch.stack(centres, dim=-2), torch.stack(corners, dim=-3), pitch
+
+
+@dataclass(frozen=True)
+class SupportHull:
+    """Every pair of support points as a candidate edge of their convex hull.
+
+    start: ``(..., E, 2)`` ground points (x, z); edge: ``(..., E, 2)`` from the start to
+    the pair's other point; orientation: ``(..., E)`` +1 or -1, the side of the edge the
+    hull lies on; on_hull: ``(..., E)`` bool, the pair is an edge of the hull (every
+    support point on one side of its line). ``E = P (P - 1) / 2`` for ``P`` points.
+    Which pairs are edges is a discrete choice and carries no gradient; where it changes,
+    the edges that trade places are collinear, so the margins stay continuous.
+    """
+
+    start: Tensor
+    edge: Tensor
+    orientation: Tensor
+    on_hull: Tensor
+
+
+def support_hull(points: Tensor, valid: Tensor) -> SupportHull:
+    """The convex hull of the ground points ``(..., P, 2)`` (x, z) where ``valid
+    (..., P)`` bool holds (the corners of the feet down), as candidate edges."""
+    count = points.shape[-2]
+    i, j = torch.triu_indices(count, count, 1)
+    start, end = points[..., i, :], points[..., j, :]
+    edge = end - start
+    rel = points[..., None, :, :] - start[..., :, None, :]  # (..., E, P, 2)
+    side = edge[..., None, 0] * rel[..., 1] - edge[..., None, 1] * rel[..., 0]
+    length2 = (edge * edge).sum(-1)
+    # Collinear corners (a flat foot's edge) must count on both sides: a tolerance in
+    # the cross product's own units (m^2).
+    tolerance = 1e-9 * length2.clamp_min(1e-12)[..., None]
+    ignored = ~valid[..., None, :]
+    left = ((side >= -tolerance) | ignored).all(-1)
+    right = ((side <= tolerance) | ignored).all(-1)
+    pair = valid[..., i] & valid[..., j] & (length2 > 1e-12)
+    on_hull = (pair & (left | right)).detach()
+    orientation = torch.where(left, 1.0, -1.0).to(points.dtype).detach()
+    return SupportHull(start=start, edge=edge, orientation=orientation, on_hull=on_hull)
+
+
+def hull_margins(hull: SupportHull, moment: Tensor, normal: Tensor) -> Tensor:
+    """Signed distances (m) of the centre of pressure inside every hull edge times the
+    total normal force: ``(..., E)`` N m, from the pressure's first moment ``moment
+    (..., 2)`` (``sum of normal force x ground point``, x and z) and the total normal
+    force ``normal (...)``. Linear in the ground wrench, so finite where the force
+    vanishes; with ``normal > 0``, every hull edge's margin >= 0 exactly when the centre
+    of pressure is inside the support polygon. Pairs off the hull are not edges and
+    their values mean nothing (mask them with ``on_hull``)."""
+    weighted = moment[..., None, :] - normal[..., None, None] * hull.start
+    cross = hull.edge[..., 0] * weighted[..., 1] - hull.edge[..., 1] * weighted[..., 0]
+    margins: Tensor = hull.orientation * cross / hull.edge.norm(dim=-1).clamp_min(1e-9)
+    return margins
+
+
+def support_points(corners: Tensor, down: Tensor) -> tuple[Tensor, Tensor]:
+    """The support polygons' corners ``(..., 2, 4, 3)`` of both feet as ground points
+    ``(..., 8, 2)`` (x, z) and which belong to a foot down ``(..., 8)`` from ``down
+    (..., 2)`` bool."""
+    points = corners[..., [0, 2]].flatten(-3, -2)
+    valid = down[..., None].expand(*down.shape, corners.shape[-2]).flatten(-2)
+    return points, valid

@@ -4,8 +4,10 @@ What :command:`lowdim check` reports, and what the paper's constraints (Section 
 ask of a motion: in flight the body moves under gravity alone, so the root's residual
 wrench must vanish (a residual force is a centre-of-mass acceleration error, a residual
 torque about the centre of mass an angular-momentum drift); in stance the ground must be
-able to supply it: pushing, not pulling; inside the friction cone; with each foot's
-centre of pressure inside its support polygon. Feet must not slide while down nor sink
+able to supply it: pushing, not pulling; inside the friction cone; with its centre of
+pressure inside the support polygon, the convex hull of the soles down (what two feet
+can supply together; the Ko-Badler split that shares it out for the joint torques is
+no condition of its own, :mod:`solver.ground`). Feet must not slide while down nor sink
 into the ground.
 
 Velocities and accelerations come from the frames by second-order central differences
@@ -44,10 +46,14 @@ from solver.dynamics import (
 )
 from solver.ground import (
     FootGeometry,
+    FootWrenches,
     above_feet,
     foot_geometry,
+    hull_margins,
     lifted_support,
     split_ground_wrench,
+    support_hull,
+    support_points,
 )
 from solver.kinematics import local_rotations
 from solver.motion import Motion
@@ -123,7 +129,7 @@ class ValidityReport:
     flight_force_pct, flight_torque_pct: residual in flight, % of body weight (x 1 m);
     friction_ratio: largest tangential/normal ground force of a foot in stance;
     pulling_frames: stance frames whose needed normal force is negative; cop_margin_m:
-    smallest signed distance of a centre of pressure inside its support polygon
+    smallest signed distance of the centre of pressure inside the support polygon of the feet down
     (negative: outside); sliding_mm: largest horizontal travel in one stance of the
     foot's heel or toe, whichever stays put better;
     penetration_mm: deepest foot point below the ground; obstacle_penetration_mm: deepest
@@ -168,7 +174,7 @@ class ValidityReport:
             ),
             (
                 self.cop_margin_m < limits.cop_margin_m,
-                f"centre of pressure {-self.cop_margin_m * 100:.1f} cm outside the foot",
+                f"centre of pressure {-self.cop_margin_m * 100:.1f} cm outside the support polygon",
             ),
             (
                 self.sliding_mm > limits.sliding_mm,
@@ -257,25 +263,19 @@ def frame_inverse_dynamics(
     return inverse_dynamics(body, q, qd, qdd, relative=frame_relative_motion(motion, cutoff_hz))
 
 
-def _polygon_margin(points: Tensor, polygon: Tensor) -> Tensor:
-    """Signed distance ``(...)`` of ground points ``(..., 2)`` (x, z) inside a convex
-    polygon ``(..., V, 2)`` (positive inside)."""
-    a = polygon
-    b = torch.roll(polygon, -1, dims=-2)
-    edge = b - a
-    rel = points[..., None, :] - a
-    cross = edge[..., 0] * rel[..., 1] - edge[..., 1] * rel[..., 0]
-    length = edge.norm(dim=-1).clamp_min(1e-12)
-    signed = cross / length
-    # Orientation-free: inside means all edges agree in sign.
-    orientation = torch.sign(
-        (
-            edge[..., 0] * torch.roll(edge, -1, dims=-2)[..., 1]
-            - edge[..., 1] * torch.roll(edge, -1, dims=-2)[..., 0]
-        ).sum(-1, keepdim=True)
-    )
-    margin: Tensor = (signed * orientation).min(dim=-1).values
-    return margin
+def _support_margin(split: FootWrenches, corners: Tensor, down: Tensor) -> Tensor:
+    """Metres ``(T,)``: the total centre of pressure's signed distance inside the
+    support polygon of the feet down (``corners (T, 2, 4, 3)``, ``down (T, 2)``); nan
+    where no foot pushes."""
+    points, valid = support_points(corners, down)
+    hull = support_hull(points, valid)
+    normal = split.force[..., 1]
+    moment = (normal[..., None] * split.cop[..., [0, 2]]).sum(-2)
+    total = normal.sum(-1)
+    margins = hull_margins(hull, moment, total) / torch.where(total > 0, total, 1.0)[:, None]
+    inside = torch.where(hull.on_hull, margins, torch.full_like(margins, math.inf))
+    margin = inside.min(dim=-1).values
+    return torch.where((total > 0) & torch.isfinite(margin), margin, math.nan)
 
 
 def _foot_world(
@@ -345,13 +345,13 @@ def validity_metrics(
     )
     normal = split.force[..., 1]
     active = down & stance[:, None]
-    margin = _polygon_margin(split.cop[..., [0, 2]], corners[..., [0, 2]])
+    margin = _support_margin(split, corners, down)
     return ValidityReport(
         flight_force_pct=_max(result.root_force.norm(dim=-1)[in_flight]) / weight * 100,
         flight_torque_pct=_max(about_com.norm(dim=-1)[in_flight]) / weight * 100,
         friction_ratio=_max(split.friction_ratio[active & (normal > 0)]),
         pulling_frames=int((active & (normal <= 0)).any(-1).sum()),
-        cop_margin_m=-_max(-margin[active & (normal > 0)]),
+        cop_margin_m=-_max(-margin[stance & (normal.sum(-1) > 0)]),
         sliding_mm=_sliding(points, schedule.down) * 1000,
         penetration_mm=max(0.0, ground - float(points[..., 1].min())) * 1000,
         body_clearance_m=float(k.origin[:, above_feet(body.skeleton, feet, k.joints), 1].min())

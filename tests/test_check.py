@@ -32,7 +32,7 @@ from solver.check import (
 )
 from solver.database import MotionDatabase
 from solver.dynamics import GRAVITY, ExternalForces, dynamics_layout, inverse_dynamics
-from solver.ground import TOE, foot_geometry
+from solver.ground import PART_CODES, foot_geometry
 from solver.kinematics import forward_kinematics
 from solver.limits import JOINT_ROLES, MAX_TORQUE, torque_limits
 from solver.motion import Motion
@@ -201,22 +201,29 @@ def test_b_standing_still_passes_every_threshold(
 
 
 def test_b_a_spec_on_the_toes_measures_the_toe_strip(db: MotionDatabase) -> None:
-    """Feet down on their toes alone (``part: "toe"``): the schedule marks them and the
-    check's support moves to the toe strip, so the ground's split and the centre of
-    pressure's margin change (the strip's geometry: ``tests/test_toe_contacts.py``)."""
+    """Feet down on their toes alone (``part: "toe"``) or their heels: the schedule marks
+    them and the check's support polygon shrinks to the toe or heel strips (the strips'
+    geometry: ``tests/test_toe_contacts.py``), so the centre of pressure's margin can
+    only fall, and falls on one side at least: it cannot lie within 0.1 mm of both the
+    toes' front edge and the heels' back edge."""
     motion, _ = standing(db)
     body = build_body(motion.skeleton, db.get("13_11").convention, 70.0)
     flat = JobSpec.model_validate(standing_spec(motion))
-    on_toes = [{"limb": "left_foot", "part": "toe"}, {"limb": "right_foot", "part": "toe"}]
-    toes = JobSpec.model_validate(
-        standing_spec(motion, phases=[{"contacts": on_toes, "duration": motion.num_frames / FPS}])
-    )
-    schedule = spec_schedule(toes, motion.num_frames, motion.frame_time)
-    assert schedule.parts is not None and bool((schedule.parts == TOE).all())
+    margins = [check_motion(motion, flat, body, db=db).validity.cop_margin_m]
+    for part in ("toe", "heel"):
+        on_part = [{"limb": "left_foot", "part": part}, {"limb": "right_foot", "part": part}]
+        spec = JobSpec.model_validate(
+            standing_spec(
+                motion, phases=[{"contacts": on_part, "duration": motion.num_frames / FPS}]
+            )
+        )
+        schedule = spec_schedule(spec, motion.num_frames, motion.frame_time)
+        assert schedule.parts is not None and bool((schedule.parts == PART_CODES[part]).all())
+        margins.append(check_motion(motion, spec, body, db=db).validity.cop_margin_m)
     assert spec_schedule(flat, motion.num_frames, motion.frame_time).parts is None
-    margins = [check_motion(motion, s, body, db=db).validity.cop_margin_m for s in (flat, toes)]
     assert all(math.isfinite(m) for m in margins)
-    assert abs(margins[0] - margins[1]) > 1e-4
+    assert margins[1] <= margins[0] + 1e-12 and margins[2] <= margins[0] + 1e-12
+    assert min(margins[1], margins[2]) < margins[0] - 1e-4
 
 
 def _sink(values: np.ndarray, motion: Motion) -> None:

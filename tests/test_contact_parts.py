@@ -63,7 +63,7 @@ def test_a_spec_with_a_toe_phase_supports_its_feet_on_the_toes(
         _, _, flat_terms, flat_cons = StageEvaluator(flat, 2).evaluate(flat.initial)
         _, _, toe_terms, toe_cons = StageEvaluator(tiptoe, 2).evaluate(tiptoe.initial)
     assert flat_cons.ineq_families == toe_cons.ineq_families
-    cop = torch.tensor([f == "cop_in_foot" for f in toe_cons.ineq_families])
+    cop = torch.tensor([f == "cop_in_support" for f in toe_cons.ineq_families])
     changed = (flat_cons.ineq - toe_cons.ineq).abs()[0] > 1e-9
     assert bool(changed[cop].any())
     # standing on the toes, a flat stance's centre of pressure falls outside the strip

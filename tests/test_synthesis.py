@@ -212,7 +212,7 @@ def test_stage_two_adds_to_stage_one_what_the_split_leaves_for_it(
     x = problem.initial.clone()
     first = StageEvaluator(problem, stage=1).evaluate(x)[3]
     second = StageEvaluator(problem, stage=2).evaluate(x)[3]
-    ground = {"ground_push", "friction_cone", "cop_in_foot"}
+    ground = {"ground_push", "friction_cone", "cop_in_support"}
     assert (ground <= set(first.ineq_families)) == early_ground
     assert not ground & set(first.ineq_families) or early_ground
     assert {"torque_limit", "flight_torque"}.isdisjoint(first.eq_families + first.ineq_families)
