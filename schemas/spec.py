@@ -140,9 +140,18 @@ class BasisChoice(_Model):
         "out of it and solved as its own spline (Section 4.1: for turns larger than the "
         "basis clips')",
     )
+    tumble: Literal["in_basis", "separate"] = Field(
+        default="in_basis",
+        description="the root's tumble (its turn head over heels about its level lateral "
+        "axis) in the PCA space, or taken out with the heading and solved as its own "
+        "spline: a flip's full circle then wraps no angle of the space (needs heading "
+        "'separate'; the heading is then the lateral axis', which a flip keeps level)",
+    )
 
     @model_validator(mode="after")
     def _check(self) -> Self:
+        if self.tumble == "separate" and self.heading != "separate":
+            raise ValueError("basis.tumble 'separate' needs basis.heading 'separate' too")
         if isinstance(self.clips, list):
             if not self.clips:
                 raise ValueError("basis.clips needs at least one clip id (or 'auto')")
@@ -160,6 +169,13 @@ class Controls(_Model):
     )
     jump_length_m: float | None = Field(default=None, ge=0, le=20)
     turn_deg: float | None = Field(default=None, ge=-1080, le=1080)
+    tumble_deg: float | None = Field(
+        default=None,
+        ge=-1080,
+        le=1080,
+        description="the root's tumble from the start pose to the end pose, degrees "
+        "(positive pitching forward: a back flip is -360); with basis.tumble 'separate'",
+    )
 
 
 class Weights(_Model):

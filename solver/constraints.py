@@ -92,6 +92,9 @@ def pose_constraints(problem: Problem, x: Tensor, motion: Trajectory) -> tuple[T
         ends_heading = u.heading @ M[[0, -1]].T - problem.headings[:, :2].to(x.dtype)
         parts.append(ends_heading)
         names += ["start_pose", "end_pose"]
+    if problem.separate_tumble:  # and its tumble, radians
+        parts.append(u.tumble @ M[[0, -1]].T - problem.tumbles[:, :2].to(x.dtype))
+        names += ["start_pose", "end_pose"]
     return torch.cat(parts, dim=-1), names
 
 
@@ -111,6 +114,9 @@ def key_pose_constraints(problem: Problem, x: Tensor) -> tuple[Tensor, list[str]
     if problem.separate_heading:  # the root's heading at each key time, radians
         heading = (spline_rows @ u.heading[..., None])[..., 0] - problem.headings[:, 2:]
         rows, names = torch.cat((rows, heading), -1), names + ["key_pose"] * P
+    if problem.separate_tumble:
+        tumble = (spline_rows @ u.tumble[..., None])[..., 0] - problem.tumbles[:, 2:]
+        rows, names = torch.cat((rows, tumble), -1), names + ["key_pose"] * P
     return rows, names
 
 

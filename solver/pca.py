@@ -59,7 +59,12 @@ from solver.preprocess import (
     remove_rotation_spikes,
     resample,
 )
-from solver.rotation import euler_to_matrix, matrix_to_euler, without_heading
+from solver.rotation import (
+    euler_to_matrix,
+    matrix_to_euler,
+    without_heading,
+    without_heading_and_tumble,
+)
 from solver.skeleton import ROTATION_CHANNELS, FloatArray, Skeleton
 
 TWO_PI = 2.0 * math.pi
@@ -274,30 +279,44 @@ def prepare_clip(
     return PreparedClip(clip_id, convention, face_positive_z(motion))
 
 
-def root_without_heading(skeleton: Skeleton, channels: FloatArray) -> tuple[FloatArray, FloatArray]:
+def root_without_heading(
+    skeleton: Skeleton, channels: FloatArray, tumble: bool = False
+) -> tuple[FloatArray, FloatArray, FloatArray]:
     """Channels ``(T, C)`` with the root's heading taken out of its rotation (``Ry(h)
-    R_free`` keeps ``R_free``, each frame's Euler triple nearest zero), and the headings
-    ``h (T,)`` radians in ``(-pi, pi]``."""
+    R_free`` keeps ``R_free``, each frame's Euler triple nearest zero), the headings
+    ``h (T,)`` and the tumbles ``p (T,)`` radians in ``(-pi, pi]``. With ``tumble`` the
+    root's turn head over heels comes out too (``Ry(h) Rx(p) R_free``,
+    :func:`solver.rotation.without_heading_and_tumble`, the heading then that of the
+    lateral axis, which a flip keeps level); without, ``p`` is zero."""
     order = skeleton.rotation_order(0)
     if len(order) != 3:
         raise ValueError(f"the root needs three rotation channels, has {order!r}")
     index = list(skeleton.rotation_channel_indices(0))
     values = np.array(channels, dtype=np.float64, copy=True)
-    free, heading = without_heading(euler_to_matrix(torch.from_numpy(values[:, index]), order))
+    R = euler_to_matrix(torch.from_numpy(values[:, index]), order)
+    if tumble:
+        free, heading, pitch = without_heading_and_tumble(R)
+    else:
+        free, heading = without_heading(R)
+        pitch = torch.zeros_like(heading)
     values[:, index] = closest_euler(matrix_to_euler(free, order).numpy(), np.zeros(3), order)
-    return values, heading.numpy()
+    return values, heading.numpy(), pitch.numpy()
 
 
-def without_root_heading(motion: Motion) -> tuple[Motion, FloatArray]:
-    """The motion with its root's heading taken out of every frame
-    (:func:`root_without_heading`, continuous in time), and the headings ``h (T,)``
-    radians, unwrapped: the root orientation split as Section 4.1 suggests for large
-    yaw changes, so that a space of turns up to 180 degrees can serve a full turn."""
+def without_root_heading(
+    motion: Motion, tumble: bool = False
+) -> tuple[Motion, FloatArray, FloatArray]:
+    """The motion with its root's heading (and with ``tumble`` its tumble) taken out of
+    every frame (:func:`root_without_heading`, continuous in time), and the headings
+    ``h (T,)`` and tumbles ``p (T,)`` radians, unwrapped: the root orientation split as
+    Section 4.1 suggests for large yaw changes, so that a space of turns up to 180
+    degrees can serve a full turn, and a back flip's full circle never wraps an angle
+    of the space."""
     skeleton = motion.skeleton
-    values, heading = root_without_heading(skeleton, motion.channels)
+    values, heading, pitch = root_without_heading(skeleton, motion.channels, tumble)
     index = list(skeleton.rotation_channel_indices(0))
     values[:, index] = continuous_euler(values[:, index], skeleton.rotation_order(0))
-    return motion.replace(channels=values), np.unwrap(heading)
+    return motion.replace(channels=values), np.unwrap(heading), np.unwrap(pitch)
 
 
 def angle_vectors(motion: Motion, index: Sequence[int]) -> FloatArray:
@@ -359,7 +378,7 @@ class Basis:
     at ``fps``, the skeleton signature and convention, the energy threshold that chose d
     (None when d was fixed), separate_heading: the poses were fitted with the root's
     heading taken out (:func:`without_root_heading`), which the motion then carries on
-    its own.
+    its own; separate_tumble: its tumble as well (implies separate_heading).
     """
 
     mean: FloatArray
@@ -380,6 +399,7 @@ class Basis:
     convention: str
     energy_threshold: float | None = None
     separate_heading: bool = False
+    separate_tumble: bool = False
 
     def __post_init__(self) -> None:
         n = len(self.channel_names)
@@ -563,6 +583,7 @@ class Basis:
             "limb_joints": list(self.limb_joints),
             "excluded_joints": list(self.excluded_joints),
             "separate_heading": self.separate_heading,
+            "separate_tumble": self.separate_tumble,
         }
 
     def save(self, path: str | os.PathLike[str]) -> None:
@@ -613,6 +634,7 @@ class Basis:
                 convention=str(meta["convention"]),
                 energy_threshold=meta["energy_threshold"],
                 separate_heading=bool(meta.get("separate_heading", False)),
+                separate_tumble=bool(meta.get("separate_tumble", False)),
             )
         except (KeyError, TypeError, ValueError, UnicodeDecodeError) as exc:
             raise ValueError(f"{path}: malformed basis file ({exc})") from None
@@ -657,16 +679,21 @@ def fit_basis(
     exclude_joints: Sequence[str] | None = None,
     limbs: Sequence[str] = (),
     separate_heading: bool = False,
+    separate_tumble: bool = False,
 ) -> Basis:
     """PCA over the poses of prepared clips (Section 4.1): mean, components, eigenvalues,
     and ``d`` by Equation 2 at ``energy`` unless ``dims`` fixes it. ``limbs`` leaves the
     angles of those limbs out (Equation 3); ``exclude_joints`` defaults to the fingers,
     thumbs and eyes; ``separate_heading`` fits the poses with the root's heading taken
-    out (:func:`without_root_heading`)."""
+    out (:func:`without_root_heading`), ``separate_tumble`` with its tumble as well."""
     check_same_skeleton(clips)
+    separate_heading = separate_heading or separate_tumble
     if separate_heading:
         clips = [
-            PreparedClip(c.clip_id, c.convention, without_root_heading(c.motion)[0]) for c in clips
+            PreparedClip(
+                c.clip_id, c.convention, without_root_heading(c.motion, separate_tumble)[0]
+            )
+            for c in clips
         ]
     skeleton = clips[0].motion.skeleton
     selection = select_channels(skeleton, exclude_joints, limbs)
@@ -705,6 +732,7 @@ def fit_basis(
         convention=clips[0].convention,
         energy_threshold=None if dims is not None else energy,
         separate_heading=separate_heading,
+        separate_tumble=separate_tumble,
     )
 
 
@@ -751,6 +779,7 @@ def build_basis(
     exclude_joints: Sequence[str] | None = None,
     limbs: Sequence[str] = (),
     separate_heading: bool = False,
+    separate_tumble: bool = False,
 ) -> Basis:
     """:func:`fit_basis` over database clips, loaded and prepared at ``fps``. Clips of
     different conventions are refused before any is loaded."""
@@ -777,4 +806,5 @@ def build_basis(
         exclude_joints=exclude_joints,
         limbs=limbs,
         separate_heading=separate_heading,
+        separate_tumble=separate_tumble,
     )

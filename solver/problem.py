@@ -168,7 +168,8 @@ class Problem:
     jump_height: ``(B',)`` metres, the requested peak COM height (NaN: none);
     headings: ``(B', 2 + P)`` radians, the root headings of the start, end and key poses,
     unwrapped along the motion (used when the basis takes the heading out: then
-    ``start``, ``end`` and ``key_poses`` hold the poses without it).
+    ``start``, ``end`` and ``key_poses`` hold the poses without it); tumbles: ``(B', 2 +
+    P)`` radians, their tumbles the same way (zero unless the basis takes it out).
 
     ``B'`` is 1 for one job's problem and B for a stack of jobs of one structure
     (:func:`stack_problems`), which differ only in those per-job fields; everything else
@@ -216,12 +217,19 @@ class Problem:
     key_spline: Tensor
     jump_height: Tensor
     headings: Tensor
+    tumbles: Tensor
 
     @property
     def separate_heading(self) -> bool:
         """Whether the root's heading is an unknown spline of its own (the basis holds
         poses without it)."""
         return self.basis.separate_heading
+
+    @property
+    def separate_tumble(self) -> bool:
+        """Whether the root's tumble (its turn head over heels about the level lateral
+        axis) is an unknown spline of its own too."""
+        return self.basis.separate_tumble
 
     @property
     def jobs(self) -> int:
@@ -259,6 +267,8 @@ class Problem:
         }
         if self.separate_heading:
             sizes["heading"] = K
+        if self.separate_tumble:
+            sizes["tumble"] = K
         if self.open_phases:
             sizes["durations"] = len(self.open_phases)
         return sizes
@@ -279,7 +289,8 @@ class Unknowns:
     control points of ``A(t)``), mean ``(B, n)`` (``Qm`` halfway through the motion),
     root ``(B, K, 3)``, swivel ``(B, K, 2)``, pitch ``(B, K, 2)`` (the feet's heel lift
     about the toe, radians, >= 0: :func:`lower_bounds`), heading ``(B, K)`` radians (empty
-    ``(B, 0)`` when the basis holds the heading), durations ``(B, P)`` seconds of every
+    ``(B, 0)`` when the basis holds the heading), tumble ``(B, K)`` radians (empty when
+    the basis holds it), durations ``(B, P)`` seconds of every
     phase (the spec's where fixed); timing: the samples' physical time under them."""
 
     coefficients: Tensor
@@ -288,6 +299,7 @@ class Unknowns:
     swivel: Tensor
     pitch: Tensor
     heading: Tensor
+    tumble: Tensor
     durations: Tensor
     timing: Timing
 
@@ -323,6 +335,7 @@ def split_unknowns(problem: Problem, x: Tensor) -> Unknowns:
         swivel=parts["swivel"].reshape(B, K, 2),
         pitch=parts["pitch"].reshape(B, K, 2),
         heading=parts["heading"] if "heading" in parts else x.new_zeros(B, 0),
+        tumble=parts["tumble"] if "tumble" in parts else x.new_zeros(B, 0),
         durations=durations,
         timing=timing,
     )
@@ -536,6 +549,7 @@ def choose_basis(db: MotionDatabase, spec: JobSpec) -> Basis:
         energy=choice.energy,
         dims=choice.dims,
         separate_heading=choice.heading == "separate",
+        separate_tumble=choice.tumble == "separate",
     )
 
 
@@ -606,6 +620,27 @@ def initial_heading_path(spec: JobSpec, times: np.ndarray, start: float, end: fl
     return path
 
 
+def initial_tumble_path(spec: JobSpec, times: np.ndarray, start: float, end: float) -> np.ndarray:
+    """``(S,)`` radians: the root's initial tumble when it is an unknown of its own: the
+    start pose's until the first flight, turning across the flights in proportion to
+    their time in the air, the end pose's after the last (a flip turns in the air); a
+    motion without a flight turns linearly."""
+    bounds = phase_bounds(spec)
+    airborne = [not p.contacts for p in spec.phases]
+    if not any(airborne):
+        w = times / float(bounds[-1])
+        return (1 - w) * start + w * end
+    air = np.array(
+        [
+            float(b - a) if up else 0.0
+            for a, b, up in zip(bounds[:-1], bounds[1:], airborne, strict=True)
+        ]
+    )
+    elapsed = np.concatenate(([0.0], np.cumsum(air)))
+    share: np.ndarray = np.interp(times, bounds, elapsed) / elapsed[-1]
+    return start + share * (end - start)
+
+
 def _initial_guess(
     basis: Basis,
     spline: UniformBSpline,
@@ -616,11 +651,13 @@ def _initial_guess(
     fixed_mean: bool,
     root_path: np.ndarray,
     heading_path: np.ndarray | None = None,
+    tumble_path: np.ndarray | None = None,
 ) -> np.ndarray:
     """Section 5: the parameters of the start and end poses, linearly interpolated, the
     root on ``root_path (S, 3)`` (:func:`initial_root_path`); ``legs (2, 4)``: their
     :func:`pose_leg_parameters`; ``heading_path (S,)``: the root's heading when it is an
-    unknown of its own (:func:`initial_heading_path`)."""
+    unknown of its own (:func:`initial_heading_path`), ``tumble_path (S,)`` its tumble
+    (:func:`initial_tumble_path`)."""
     index = list(basis.channel_index)
     a0, a1 = basis.project(start[index]), basis.project(end[index])
     if not fixed_mean:  # the coordinates C = m + A, about the basis mean at first
@@ -632,10 +669,11 @@ def _initial_guess(
     swivel = spline.fit(times, (1 - w) * legs[0, :2] + w * legs[1, :2])
     pitch = spline.fit(times, (1 - w) * legs[0, 2:] + w * legs[1, 2:]).clip(min=0.0)
     parts = [coefficients.ravel(), root.ravel(), swivel.ravel(), pitch.ravel()]
-    if heading_path is not None:
-        heading = spline.fit(times, heading_path[:, None]).ravel()
-        heading[0], heading[-1] = heading_path[0], heading_path[-1]  # clamped: the poses'
-        parts.append(heading)
+    for path in (heading_path, tumble_path):
+        if path is not None:
+            turn = spline.fit(times, path[:, None]).ravel()
+            turn[0], turn[-1] = path[0], path[-1]  # clamped: the poses'
+            parts.append(turn)
     return np.concatenate(parts)
 
 
@@ -805,6 +843,7 @@ PER_JOB_FIELDS = (
     "key_poses",
     "jump_height",
     "headings",
+    "tumbles",
 )
 
 
@@ -837,6 +876,7 @@ def stack_problems(problems: list[Problem]) -> Problem:
         key_poses=cat("key_poses"),
         jump_height=cat("jump_height"),
         headings=cat("headings"),
+        tumbles=cat("tumbles"),
     )
 
 
@@ -906,12 +946,20 @@ def build_problem(db: MotionDatabase, spec: JobSpec) -> Problem:
         [pose_leg_parameters(skeleton, legs, feet, pose) for pose in (start, end)]  # type: ignore[arg-type]
     )
     key_fields = _key_pose_fields(spec, skeleton, poses, spline)
-    headings = pose_headings(spec, skeleton, start, end, key_fields["key_poses"][0].numpy())
+    tumble = basis.separate_tumble
+    headings, tumbles = pose_turns(
+        spec, skeleton, start, end, key_fields["key_poses"][0].numpy(), tumble
+    )
     if basis.separate_heading:
-        start, end = pose_without_heading(skeleton, start), pose_without_heading(skeleton, end)
+        start = pose_without_heading(skeleton, start, tumble)
+        end = pose_without_heading(skeleton, end, tumble)
         key_fields["key_poses"] = float_tensor(
-            [pose_without_heading(skeleton, k) for k in key_fields["key_poses"][0].numpy()]
+            [pose_without_heading(skeleton, k, tumble) for k in key_fields["key_poses"][0].numpy()]
         ).reshape(key_fields["key_poses"].shape)
+    start, end = on_basis_branch(basis, start), on_basis_branch(basis, end)
+    key_fields["key_poses"] = float_tensor(
+        [on_basis_branch(basis, k) for k in key_fields["key_poses"][0].numpy()]
+    ).reshape(key_fields["key_poses"].shape)
     initial = _initial_guess(
         basis,
         spline,
@@ -924,6 +972,7 @@ def build_problem(db: MotionDatabase, spec: JobSpec) -> Problem:
         initial_heading_path(spec, times, float(headings[0]), float(headings[1]))
         if basis.separate_heading
         else None,
+        initial_tumble_path(spec, times, float(tumbles[0]), float(tumbles[1])) if tumble else None,
     )
     if open_phases(spec):
         initial = np.concatenate((initial, nominal_durations(spec)[list(open_phases(spec))]))
@@ -948,41 +997,71 @@ def build_problem(db: MotionDatabase, spec: JobSpec) -> Problem:
             [math.nan if spec.controls.jump_height_m is None else spec.controls.jump_height_m]
         ),
         headings=float_tensor(headings)[None],
+        tumbles=float_tensor(tumbles)[None],
         **key_fields,
     )
 
 
-def pose_without_heading(skeleton: Skeleton, pose: np.ndarray) -> np.ndarray:
-    """``pose (C,)`` channels with the root's heading taken out of its rotation, as the
-    basis of :func:`solver.pca.without_root_heading` holds poses."""
-    free, _ = root_without_heading(skeleton, pose[None])
+def on_basis_branch(basis: Basis, pose: np.ndarray) -> np.ndarray:
+    """``pose (C,)`` with the basis' angles on the Euler branch nearest its mean (the same
+    rotations): what its projection reads (:meth:`solver.pca.Basis.project`), so that the
+    pose constraints and the initial guess agree where a pose holds an angle a turn away
+    (a back flip's foot near +-180 degrees)."""
+    out = np.array(pose, dtype=np.float64, copy=True)
+    index = list(basis.channel_index)
+    out[index] = basis.align(out[index])
+    return out
+
+
+def pose_without_heading(skeleton: Skeleton, pose: np.ndarray, tumble: bool = False) -> np.ndarray:
+    """``pose (C,)`` channels with the root's heading (and with ``tumble`` its tumble)
+    taken out of its rotation, as the basis of :func:`solver.pca.without_root_heading`
+    holds poses."""
+    free, _, _ = root_without_heading(skeleton, pose[None], tumble)
     out: np.ndarray = free[0]
     return out
 
 
-def pose_headings(
-    spec: JobSpec, skeleton: Skeleton, start: np.ndarray, end: np.ndarray, keys: np.ndarray
-) -> np.ndarray:
-    """``(2 + P,)`` radians: the root headings of the start, end and key poses
-    (``keys (P, C)``), unwrapped along the motion: the end's by the spec's
-    ``controls.turn_deg`` where given (a full turn ends facing where it began), else the
-    nearest; each key pose's nearest the start-to-end interpolation at its time."""
+def pose_turns(
+    spec: JobSpec,
+    skeleton: Skeleton,
+    start: np.ndarray,
+    end: np.ndarray,
+    keys: np.ndarray,
+    tumble: bool = False,
+) -> tuple[np.ndarray, np.ndarray]:
+    """``(2 + P,)`` radians each: the root headings and tumbles of the start, end and key
+    poses (``keys (P, C)``; :func:`solver.pca.root_without_heading`), unwrapped along the
+    motion: the end's by the spec's ``controls.turn_deg`` and ``controls.tumble_deg``
+    where given (a full turn ends facing where it began, a back flip upright again),
+    else the nearest; each key pose's nearest the start-to-end interpolation at its
+    time. The tumbles are zero without ``tumble``."""
 
-    def heading(pose: np.ndarray) -> float:
-        return float(root_without_heading(skeleton, pose[None])[1][0])
+    def turns(pose: np.ndarray) -> tuple[float, float]:
+        _, h, p = root_without_heading(skeleton, pose[None], tumble)
+        return float(h[0]), float(p[0])
 
-    def nearest(angle: float, reference: float) -> float:
-        return angle + 2 * math.pi * round((reference - angle) / (2 * math.pi))
-
-    h0 = heading(start)
-    turn = spec.controls.turn_deg
-    h1 = nearest(heading(end), h0 + (0.0 if turn is None else math.radians(turn)))
     total = float(phase_bounds(spec)[-1])
-    out = [h0, h1]
-    for key, pose in zip(spec.key_poses, keys, strict=True):
-        w = min(max(key.time / total, 0.0), 1.0)
-        out.append(nearest(heading(pose), (1 - w) * h0 + w * h1))
-    return np.array(out, dtype=np.float64)
+    weights = [min(max(k.time / total, 0.0), 1.0) for k in spec.key_poses]
+    poses = [turns(pose) for pose in (start, end, *keys)]
+    controls = (spec.controls.turn_deg, spec.controls.tumble_deg)
+    out = []
+    for axis, control in enumerate(controls):
+        angles = [pose[axis] for pose in poses]
+        first = angles[0]
+        last = _nearest_turn(angles[1], first + (0.0 if control is None else math.radians(control)))
+        along = [first, last]
+        along += [
+            _nearest_turn(a, (1 - w) * first + w * last)
+            for a, w in zip(angles[2:], weights, strict=True)
+        ]
+        out.append(np.array(along, dtype=np.float64))
+    return out[0], out[1]
+
+
+def _nearest_turn(angle: float, reference: float) -> float:
+    """``angle`` plus the whole turns that bring it nearest ``reference`` (radians)."""
+    return angle + 2 * math.pi * round((reference - angle) / (2 * math.pi))
 
 
 def _key_pose_fields(
@@ -1111,7 +1190,8 @@ def trajectory(problem: Problem, x: Tensor) -> Trajectory:
         q = q.index_copy(-1, torch.tensor(basis.held_index), held)
     q = q.index_copy(-1, torch.arange(3), M @ u.root)
     if problem.separate_heading:
-        q = turned_root(problem.skeleton, q, u.heading @ M.T)
+        tumble = u.tumble @ M.T if problem.separate_tumble else None
+        q = turned_root(problem.skeleton, q, u.heading @ M.T, tumble)
     swivel = M @ u.swivel  # (B, S, 2)
     pitch = M @ u.pitch  # (B, S, 2)
     q, violation, excess = _legs_by_ik(problem, q, swivel, pitch)
@@ -1132,20 +1212,31 @@ def trajectory(problem: Problem, x: Tensor) -> Trajectory:
     )
 
 
-def turned_root(skeleton: Skeleton, q: Tensor, heading: Tensor) -> Tensor:
+def turned_root(
+    skeleton: Skeleton, q: Tensor, heading: Tensor, tumble: Tensor | None = None
+) -> Tensor:
     """Channels ``q (B, S, C)`` whose root rotation ``R_free`` (without heading) is turned
-    to ``Ry(heading) R_free``, ``heading (B, S)`` radians: the root's Euler triple of
-    the product, on the branch nearest ``R_free``'s angles with the heading added to
-    the Y channel (continuous through any number of turns where Y is the order's first
-    or last axis; with Y in the middle an upright root turning past 90 degrees passes
-    the order's gimbal lock and its triple jumps, as the captured clips' do; the
-    dynamics take the root's rates from its rotation matrices, not these angles)."""
+    to ``Ry(heading) R_free``, ``heading (B, S)`` radians, or with ``tumble (B, S)`` to
+    ``Ry(heading) Rx(tumble) R_free``: the root's Euler triple of the product, on the
+    branch nearest ``R_free``'s angles with the heading added to the Y channel and the
+    tumble to the X channel (continuous through any number of turns where Y is the
+    order's first or last axis; with Y in the middle an upright root turning past 90
+    degrees passes the order's gimbal lock and its triple jumps, as the captured clips'
+    do, and a tumbling root's triple jumps as well; the dynamics take the root's rates
+    from its rotation matrices, not these angles)."""
     index = list(skeleton.rotation_channel_indices(0))
     order = skeleton.rotation_order(0)
     free = q[..., index]
-    R = axis_rotation("Y", heading) @ euler_to_matrix(free, order)
+    turn = axis_rotation("Y", heading)
+    if tumble is not None:
+        turn = turn @ axis_rotation("X", tumble)
+    R = turn @ euler_to_matrix(free, order)
     on_y = torch.tensor([1.0 if axis == "Y" else 0.0 for axis in order], dtype=q.dtype)
-    reference = (free + heading[..., None] * on_y).detach()
+    reference = free + heading[..., None] * on_y
+    if tumble is not None:
+        on_x = torch.tensor([1.0 if axis == "X" else 0.0 for axis in order], dtype=q.dtype)
+        reference = reference + tumble[..., None] * on_x
+    reference = reference.detach()
     turned = _nearest_euler(matrix_to_euler(R, order), reference, order)
     return q.index_copy(-1, torch.tensor(index), turned)
 

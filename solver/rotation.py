@@ -215,6 +215,31 @@ def without_heading(R: Tensor) -> tuple[Tensor, Tensor]:
     return axis_rotation("Y", -h) @ R, h
 
 
+def lateral_heading_angle(R: Tensor) -> Tensor:
+    """Yaw about +Y of the frame's local +X (lateral) axis, zero when it points along
+    world +X: the heading of a body turning head over heels about that axis, whose
+    forward axis sweeps through the vertical while its lateral axis stays level.
+
+    R: ``(..., 3, 3)`` -> ``(...)`` radians in ``(-pi, pi]``; equal to
+    :func:`heading_angle` for rotations about +Y alone.
+    """
+    lateral = R[..., :, 0]
+    return _half_open(torch.atan2(-lateral[..., 2], lateral[..., 0]))
+
+
+def without_heading_and_tumble(R: Tensor) -> tuple[Tensor, Tensor, Tensor]:
+    """``R (..., 3, 3)`` as ``Ry(h) @ Rx(p) @ R_free``: the heading ``h`` of the lateral
+    axis (:func:`lateral_heading_angle`), then the tumble ``p`` about that level axis,
+    the angle of the local +Y axis of ``Ry(-h) R`` about +X (zero upright, positive
+    pitching forward), both ``(...)`` in ``(-pi, pi]``; returns ``(R_free, h, p)``. A
+    back flip's root turns a full circle in ``p`` while ``R_free`` stays near upright."""
+    h = lateral_heading_angle(R)
+    level = axis_rotation("Y", -h) @ R
+    up = level[..., :, 1]
+    p = _half_open(torch.atan2(up[..., 2], up[..., 1]))
+    return axis_rotation("X", -p) @ level, h, p
+
+
 def _vee_of_skew_part(M: Tensor) -> Tensor:
     """``(..., 3)`` vector of the skew-symmetric part of ``M (..., 3, 3)``."""
     return 0.5 * torch.stack(

@@ -34,7 +34,7 @@ from solver.ground import foot_geometry
 from solver.kinematics import forward_kinematics, local_rotations
 from solver.motion import Motion
 from solver.preprocess import face_positive_z
-from solver.rotation import heading_angle
+from solver.rotation import heading_angle, without_heading_and_tumble
 
 _PART: dict[FootContact, ContactPart] = {"foot": "whole", "heel": "heel", "toe": "toe"}
 _LIMBS: tuple[Limb, Limb] = ("left_foot", "right_foot")
@@ -151,16 +151,28 @@ def pose_channels(motion: Motion, frame: int) -> list[float]:
     return [round(float(v), 6) for v in values]
 
 
+# Degrees of tumble beyond which a clip is a flip: its root's forward axis sweeps
+# through the vertical, so its heading is read from the lateral axis.
+FLIP_TUMBLE_DEG = 180.0
+
+
 def clip_controls(motion: Motion, convention: str, phases: list[Phase]) -> Controls:
     """Peak COM height (when the clip has a flight), horizontal root travel and turn (the
-    root's heading change, unwrapped over the frames)."""
+    root's heading change, unwrapped over the frames); for a flip (a tumble beyond
+    :data:`FLIP_TUMBLE_DEG`), its tumble and the lateral axis' turn."""
     body = build_body(motion.skeleton, convention)
     q = motion.channels_tensor()
     zero = torch.zeros_like(q)
     com = momentum(body, body_kinematics(body, q, zero, zero)).com.numpy()
     root = motion.root_position()
+    R = local_rotations(motion.skeleton, q)[:, 0]
     # Unwrapped over every frame: a 265 degree jump turn must not read as -95.
-    yaw = np.unwrap(heading_angle(local_rotations(motion.skeleton, q)[:, 0]).numpy())
+    yaw = np.unwrap(heading_angle(R).numpy())
+    lateral_yaw, pitch = (np.unwrap(a.numpy()) for a in without_heading_and_tumble(R)[1:])
+    tumble = math.degrees(float(pitch[-1] - pitch[0]))
+    flip = abs(tumble) > FLIP_TUMBLE_DEG
+    if flip:
+        yaw = lateral_yaw
     turn = math.degrees(float(yaw[-1] - yaw[0]))
     return Controls(
         jump_height_m=round(float(com[:, 1].max()), 4)
@@ -168,6 +180,7 @@ def clip_controls(motion: Motion, convention: str, phases: list[Phase]) -> Contr
         else None,
         jump_length_m=round(float(np.linalg.norm(root[-1, [0, 2]] - root[0, [0, 2]])), 4),
         turn_deg=round(turn, 2),
+        tumble_deg=round(tumble, 2) if flip else None,
     )
 
 
@@ -198,6 +211,9 @@ def spec_from_clip(
         basis = basis.model_copy(update={"exclude": [*basis.exclude, record.id]})
     sketch = sketch_clip(motion)
     phases = phases_from_sketch(sketch)
+    controls = clip_controls(sketch.motion, record.convention, phases)
+    if controls.tumble_deg is not None:  # a flip: its full circle stays out of the space
+        basis = basis.model_copy(update={"heading": "separate", "tumble": "separate"})
     return JobSpec(
         name=f"from {record.id}",
         character=Character(clip=character_clip),
@@ -205,6 +221,6 @@ def spec_from_clip(
         phases=phases,
         start_pose=PoseRef(channels=pose_channels(sketch.motion, 0)),
         end_pose=PoseRef(channels=pose_channels(sketch.motion, sketch.motion.num_frames - 1)),
-        controls=clip_controls(sketch.motion, record.convention, phases),
+        controls=controls,
         output_fps=round(motion.fps, 6),
     )

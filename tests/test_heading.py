@@ -63,7 +63,7 @@ def test_a_clip_without_its_root_heading_keeps_everything_else(db: MotionDatabas
     the heading comes back unwrapped, the heading times the free rotation is the clip's
     root rotation, and no other channel changes."""
     (clip,) = load_prepared(db, ["91_58"], 30.0)
-    free, heading = without_root_heading(clip.motion)
+    free, heading, _ = without_root_heading(clip.motion)
     q, q_free = clip.motion.channels_tensor(), free.channels_tensor()
     R, R_free = (
         local_rotations(clip.motion.skeleton, q)[:, 0],
