@@ -119,20 +119,48 @@ KNEE_MARGIN = math.radians(10.0)
 REACH_LIMIT = ReachLimit(min_flexion=math.radians(10.0), softness=1e-3)
 
 
-def blend_layout(times: np.ndarray, down: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Nearest stance sample ``(S, 2)`` of each foot and the correction weight ``(S, 2)``:
-    1 in stance, ``exp(-(dt / BLEND_TIME)^2)`` at ``dt`` seconds from the nearest stance."""
+def blend_layout(times: np.ndarray, down: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """How the legs' IK corrections reach the samples where a foot is up.
+
+    Returns each sample's nearest stance sample of each foot ``(S, 2)`` (where its
+    targets come from), and ``index, weight (2, S, 2)``: the foot's last stance sample
+    at or before the sample and its first at or after, with the weights of their IK
+    corrections. In stance the sample itself with weights 1 and 0; in the air each
+    stance's correction fades as ``g(dt) = exp(-(dt / BLEND_TIME)^2)`` from its end,
+    and across a gap between two stances a quintic smoothstep ``s(u)`` of the gap's
+    fraction ``u`` hands the one over to the other (``g (1 - s)`` and ``g s``), so the
+    correction moves with two continuous derivatives through the air. (Taking the
+    nearest stance's correction alone switched it in mid-flight: a step of ``g`` at half
+    the gap, 0.8 % of the correction in a 0.44 s flight, a leg's angular momentum
+    jumping by about 1 % of body weight x 1 m there, and 78 % in a run's 0.1 s flight.)
+    Before a foot's first stance and after its last, the one neighbour's fade alone."""
     S = len(times)
-    index = np.tile(np.arange(S)[:, None], (1, 2))
-    weight = np.zeros((S, 2))
+    samples = np.arange(S)
+    nearest = np.tile(samples[:, None], (1, 2))
+    index = np.tile(samples[None, :, None], (2, 1, 2))
+    weight = np.zeros((2, S, 2))
     for side in range(2):
         stance = np.flatnonzero(down[:, side])
         if stance.size == 0:
             continue
-        nearest = stance[np.abs(times[:, None] - times[stance][None, :]).argmin(axis=1)]
-        index[:, side] = nearest
-        weight[:, side] = np.exp(-(((times - times[nearest]) / BLEND_TIME) ** 2))
-    return index, weight
+        nearest[:, side] = stance[np.abs(times[:, None] - times[stance][None, :]).argmin(axis=1)]
+        before = np.searchsorted(stance, samples, side="right") - 1
+        after = np.searchsorted(stance, samples, side="left")
+        has_before, has_after = before >= 0, after < stance.size
+        prev = stance[before.clip(min=0)]
+        following = stance[after.clip(max=stance.size - 1)]
+        fade_prev = np.where(has_before, np.exp(-(((times - times[prev]) / BLEND_TIME) ** 2)), 0.0)
+        fade_next = np.where(
+            has_after, np.exp(-(((times[following] - times) / BLEND_TIME) ** 2)), 0.0
+        )
+        gap = times[following] - times[prev]
+        both = has_before & has_after & (gap > 0)
+        u = np.where(both, (times - times[prev]) / np.where(both, gap, 1.0), 0.0)
+        handed = u**3 * (10.0 - 15.0 * u + 6.0 * u**2)
+        index[0, :, side], index[1, :, side] = prev, following
+        weight[0, :, side] = fade_prev * np.where(both, 1.0 - handed, 1.0)
+        weight[1, :, side] = fade_next * np.where(both, handed, np.where(has_before, 0.0, 1.0))
+    return nearest, index, weight
 
 
 @dataclass(frozen=True, eq=False)
@@ -155,9 +183,10 @@ class Problem:
     weights; spline: ``(S, K)``
     evaluation matrix; targets: ``(B', S, 2, 3)`` world support centres of the feet (where a
     foot is up: those of its nearest stance sample); facing: ``(B', S, 2)`` radians;
-    blend_index, blend_weight: ``(S, 2)`` each sample's nearest stance sample of each
-    foot and the weight of that stance's IK correction there (1 in stance, fading over
-    :data:`BLEND_TIME` in the air); start, end: ``(B', C)`` channels of the start and end
+    blend_index, blend_weight: ``(2, S, 2)`` each sample's last stance sample of each
+    foot before it and first after it, and the weights of those stances' IK corrections
+    there (:func:`blend_layout`: 1 and 0 in stance, fading over :data:`BLEND_TIME` in the
+    air); start, end: ``(B', C)`` channels of the start and end
     poses (metres, radians); end_legs: ``(B', 2, 4)`` the start and end poses' knee
     swivels and heel lifts (left, right); initial: ``(B', N)`` the initial guesses;
     knee_limit: radians of each knee's largest stance flexion; mean_outside: ``(B', n)``
@@ -790,8 +819,8 @@ def grid_fields(spec: JobSpec, times: np.ndarray, control_points: int) -> dict[s
     """The :class:`Problem` fields that depend on the sample times ``(S,)``: contacts,
     flights, targets, IK blending, differences and the spline matrix."""
     down, targets, facing, part = contact_layout(spec, times)
-    blend_index, blend_weight = blend_layout(times, down)
-    targets, facing = fill_targets(targets, facing, blend_index)
+    nearest_stance, blend_index, blend_weight = blend_layout(times, down)
+    targets, facing = fill_targets(targets, facing, nearest_stance)
     windows = flight_windows(spec)
     flight = ~down.any(axis=1)
     inside = (times[:, None] > windows[None, :, 0]) & (times[:, None] < windows[None, :, 1])
@@ -1407,8 +1436,10 @@ def _legs_by_ik(
             else:
                 angles = _unwrap_in_time(_nearest_euler(matrix_to_euler(R, order), pca, order))
             correction = angles - pca
-            nearest = correction.index_select(1, problem.blend_index[:, side])
-            blended = pca + problem.blend_weight[:, side, None].to(q.dtype) * nearest
+            blended = pca
+            for end in range(2):  # the stances before and after
+                stance = correction.index_select(1, problem.blend_index[end, :, side])
+                blended = blended + problem.blend_weight[end, :, side, None].to(q.dtype) * stance
             q = q.index_copy(-1, torch.tensor(idx), blended)
         violations.append(
             torch.where(

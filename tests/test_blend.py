@@ -1,0 +1,66 @@
+"""How the legs' IK corrections reach the air (:func:`solver.problem.blend_layout`):
+exact in stance, and continuous with two derivatives from one stance to the next, in a
+run's short flight as in a jump's long one."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from solver.problem import BLEND_TIME, blend_layout
+
+RATE = 2000.0  # Hz: fine enough that a step shows against the smooth change
+
+
+def schedule(flight_s: float) -> tuple[np.ndarray, np.ndarray]:
+    """0.3 s on the left foot, a flight of ``flight_s``, 0.3 s on it again; the right
+    foot down only in the second stance (its first stance comes after the flight)."""
+    times = np.arange(0.0, 0.6 + flight_s + 1e-9, 1.0 / RATE)
+    down = np.zeros((len(times), 2), dtype=bool)
+    down[:, 0] = (times <= 0.3) | (times >= 0.3 + flight_s)
+    down[:, 1] = times >= 0.3 + flight_s
+    return times, down
+
+
+def carried(index: np.ndarray, weight: np.ndarray, correction: np.ndarray) -> np.ndarray:
+    """``(S, 2)`` the correction each sample receives, for per-sample corrections
+    ``correction (S, 2)``."""
+    sides = np.arange(2)[None, :]
+    out: np.ndarray = (
+        weight[0] * correction[index[0], sides] + weight[1] * correction[index[1], sides]
+    )
+    return out
+
+
+@pytest.mark.parametrize("flight_s", [0.1, 0.44])
+def test_the_correction_is_exact_in_stance_and_smooth_in_the_air(flight_s: float) -> None:
+    times, down = schedule(flight_s)
+    nearest, index, weight = blend_layout(times, down)
+    # stance samples carry their own correction, wholly
+    rows, sides = np.nonzero(down)
+    assert (index[:, rows, sides] == rows).all()
+    assert (weight[0][down] == 1.0).all() and (weight[1][down] == 0.0).all()
+    # corrections that differ between the stances: the carried one moves smoothly
+    correction = np.where(times[:, None] < 0.3 + flight_s / 2, 1.0, -1.0) * np.ones((1, 2))
+    path = carried(index, weight, correction)[:, 0]
+    step = 1.0 / RATE
+    assert np.abs(np.diff(path)).max() < 2.0 * 2.5 * step / BLEND_TIME  # no jump
+    second = np.abs(np.diff(path, 2)).max() / step**2
+    assert second < 40.0 / BLEND_TIME**2  # bounded acceleration, no impulse
+    # the old rule, the nearest stance's correction alone, steps in mid-flight
+    middle = np.argmin(np.abs(times - (0.3 + flight_s / 2)))
+    fade = np.exp(-((flight_s / 2 / BLEND_TIME) ** 2))
+    assert abs(path[middle + 1] - path[middle - 1]) < 0.05 * 2 * fade
+    # the targets come from the nearest stance
+    air = ~down[:, 0]
+    assert (np.abs(times[nearest[air, 0]] - times[air]) <= flight_s / 2 + step).all()
+
+
+def test_before_a_feet_first_stance_only_that_stance_fades_in() -> None:
+    times, down = schedule(0.2)
+    _, index, weight = blend_layout(times, down)
+    first = np.flatnonzero(down[:, 1])[0]
+    before = np.arange(first)
+    assert (index[1, before, 1] == first).all() and (weight[0, before, 1] == 0.0).all()
+    expected = np.exp(-(((times[first] - times[before]) / BLEND_TIME) ** 2))
+    np.testing.assert_allclose(weight[1, before, 1], expected, rtol=0, atol=1e-15)
