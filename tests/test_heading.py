@@ -14,7 +14,6 @@ from scipy.spatial.transform import Rotation
 
 from schemas.spec import BasisChoice, JobSpec
 from solver.bvh import format_bvh, parse_bvh
-from solver.check import database_poses, resolve_pose
 from solver.database import MotionDatabase
 from solver.feasibility import problem_conflicts
 from solver.kinematics import forward_kinematics, local_rotations
@@ -24,12 +23,12 @@ from solver.problem import (
     initial_heading_path,
     phase_bounds,
     split_unknowns,
-    stack_problems,
     trajectory,
 )
 from solver.rotation import axis_rotation, heading_angle, without_heading
 from solver.sketch import spec_from_clip
-from solver.synthesis import StageEvaluator, sample_motion
+from solver.synthesis import sample_motion
+from tests.specs import assert_turned_root_meets_its_poses
 
 TURN_BASIS = ["91_46", "91_51"]  # jump turns of 98 and 92 degrees
 
@@ -111,19 +110,7 @@ def test_the_motion_turns_by_its_heading_spline(db: MotionDatabase, half_turn: J
     spline = (split_unknowns(problem, x).heading @ problem.spline.T)[0].numpy()
     np.testing.assert_allclose(heading - heading[0], spline - spline[0], atol=1e-3)
     assert math.degrees(spline[-1] - spline[0]) == pytest.approx(176, abs=3)
-    poses = database_poses(db)
-    for sample, pose in ((0, half_turn.start_pose), (-1, half_turn.end_pose)):
-        channels = resolve_pose(pose, problem.skeleton, poses, "pose")
-        wanted = forward_kinematics(problem.skeleton, torch.from_numpy(channels)[None]).rotation[
-            0, 0
-        ]
-        torch.testing.assert_close(R[sample], wanted, rtol=0, atol=1e-6)
-    cons = StageEvaluator(problem, 1).evaluate(x)[3]
-    rows = [i for i, f in enumerate(cons.eq_families) if f in ("start_pose", "end_pose")]
-    assert float(cons.eq[0, rows].abs().max()) < 1e-9
-    both = stack_problems([problem, problem])
-    stacked = StageEvaluator(both, 1).evaluate(torch.cat([x, x]))[3]
-    torch.testing.assert_close(stacked.eq[1], cons.eq[0], rtol=1e-10, atol=1e-12)
+    assert_turned_root_meets_its_poses(db, problem, half_turn)
 
 
 def test_a_full_turn_more_is_asked_by_the_turn_control(

@@ -15,11 +15,10 @@ from pydantic import ValidationError
 from scipy.spatial.transform import Rotation
 
 from schemas.spec import BasisChoice, JobSpec
-from solver.check import database_poses, resolve_pose
 from solver.database import MotionDatabase
 from solver.kinematics import forward_kinematics
 from solver.pca import Basis, build_basis, without_root_heading
-from solver.problem import build_problem, split_unknowns, stack_problems, trajectory
+from solver.problem import build_problem, split_unknowns, trajectory
 from solver.rotation import (
     axis_rotation,
     heading_angle,
@@ -27,7 +26,7 @@ from solver.rotation import (
     without_heading_and_tumble,
 )
 from solver.sketch import spec_from_clip
-from solver.synthesis import StageEvaluator
+from tests.specs import assert_turned_root_meets_its_poses
 
 FLIP = "88_01"  # CMU subject 8's back flip (ASF/AMC)
 
@@ -121,16 +120,4 @@ def test_the_motion_tumbles_by_its_tumble_spline(db: MotionDatabase, back_flip: 
     spline = (split_unknowns(problem, x).tumble @ problem.spline.T)[0].numpy()
     np.testing.assert_allclose(np.unwrap(tumble.numpy()), spline, atol=0.1)
     assert math.degrees(spline[-1] - spline[0]) == pytest.approx(-354.9, abs=0.5)
-    poses = database_poses(db)
-    for sample, pose in ((0, back_flip.start_pose), (-1, back_flip.end_pose)):
-        channels = resolve_pose(pose, problem.skeleton, poses, "pose")
-        wanted = forward_kinematics(problem.skeleton, torch.from_numpy(channels)[None]).rotation[
-            0, 0
-        ]
-        torch.testing.assert_close(R[sample], wanted, rtol=0, atol=1e-6)
-    cons = StageEvaluator(problem, 1).evaluate(x)[3]
-    rows = [i for i, f in enumerate(cons.eq_families) if f in ("start_pose", "end_pose")]
-    assert float(cons.eq[0, rows].abs().max()) < 1e-9
-    both = stack_problems([problem, problem])
-    stacked = StageEvaluator(both, 1).evaluate(torch.cat([x, x]))[3]
-    torch.testing.assert_close(stacked.eq[1], cons.eq[0], rtol=1e-10, atol=1e-12)
+    assert_turned_root_meets_its_poses(db, problem, back_flip)
