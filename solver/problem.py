@@ -24,6 +24,10 @@ job, are the B-spline control points of
   basis then holds every pose with its root turned to face +Z, and the root's rotation
   is ``Ry(h(t)) R_free(t)`` (:func:`turned_root`), so that a space of turns up to 180
   degrees serves a full turn, which no interpolation inside it reaches.
+* with ``basis.tumble: separate`` as well, the root's tumble ``p(t)`` (``K``): the
+  rotation is ``Ry(h(t)) Rx(p(t)) R_free(t)``, the heading then that of the lateral
+  axis (:func:`solver.rotation.without_heading_and_tumble`), so that a back flip's full
+  circle wraps no angle of the space or the splines.
 
 At the samples where a foot is on the ground its leg's hip, knee and ankle angles are not
 taken from the PCA space but from analytic IK (:mod:`solver.ik`) to the contact target,
