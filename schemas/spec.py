@@ -280,6 +280,11 @@ class JobSpec(_Model):
                 )
         if self.controls.jump_height_m is not None and not any(p.is_flight for p in self.phases):
             raise ValueError("controls.jump_height_m needs a flight phase")
+        if self.controls.tumble_deg is not None and self.basis.tumble != "separate":
+            raise ValueError(
+                "controls.tumble_deg needs basis.tumble 'separate' (the tumble is then a "
+                "spline of its own; inside the space it has no angle to unwrap)"
+            )
         for i, phase in enumerate(self.phases):
             for j, contact in enumerate(phase.contacts):
                 for k, obstacle in enumerate(self.obstacles):

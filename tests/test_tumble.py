@@ -94,6 +94,9 @@ def test_spec_from_a_flip_takes_its_tumble_out(back_flip: JobSpec) -> None:
     assert abs(back_flip.controls.turn_deg or 0.0) < 20  # the lateral axis' heading
     with pytest.raises(ValidationError, match=r"needs basis\.heading"):
         BasisChoice(clips=[FLIP], tumble="separate")
+    in_basis = back_flip.basis.model_copy(update={"heading": "in_basis", "tumble": "in_basis"})
+    with pytest.raises(ValidationError, match=r"tumble_deg needs basis\.tumble"):
+        JobSpec.model_validate({**back_flip.model_dump(), "basis": in_basis.model_dump()})
 
 
 def test_a_tumble_free_basis_says_so_through_a_file(db: MotionDatabase, tmp_path: Path) -> None:
