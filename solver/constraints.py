@@ -30,9 +30,7 @@ from solver.ground import (
     HEEL,
     above_feet,
     heel_lift_support,
-    hull_margins,
-    support_hull,
-    support_points,
+    support_margins,
 )
 from solver.objective import G, StanceGround, actuated_torques, stance_ground
 from solver.obstacles import leg_points, obstacle_boxes, signed_distance
@@ -176,13 +174,10 @@ def ground_constraints(
         [torch.where(down, -fy, inactive), torch.where(down, ft2 - mu * mu * fy * fy, inactive)],
         dim=-1,
     )  # (B, S, 4)
-    points, valid = support_points(_support_corners(problem, dynamics, ground), down)
-    hull = support_hull(points, valid)
-    moment = (
-        split.force[..., 1, None] * ground.centre[..., [0, 2]] + split.pressure_moment[..., [0, 2]]
-    ).sum(-2)
-    margins = hull_margins(hull, moment, split.force[..., 1].sum(-1)) / weight
-    on_hull = hull.on_hull & stance[None, :, None]
+    corners = _support_corners(problem, dynamics, ground)
+    margins, on_hull, _ = support_margins(split, ground.centre, corners, down)
+    margins = margins / weight
+    on_hull = on_hull & stance[None, :, None]
     cop = torch.where(on_hull, -margins, -torch.ones_like(margins))  # (B, S, 28)
     stacked = torch.cat([feet, cop], dim=-1)[:, stance]
     names = ["ground_push"] * 2 + ["friction_cone"] * 2 + ["cop_in_support"] * cop.shape[-1]

@@ -324,6 +324,25 @@ def hull_margins(hull: SupportHull, moment: Tensor, normal: Tensor) -> Tensor:
     return margins
 
 
+def support_margins(
+    wrenches: FootWrenches, centres: Tensor, corners: Tensor, down: Tensor
+) -> tuple[Tensor, Tensor, Tensor]:
+    """The ground's total centre of pressure against the support polygon of the feet
+    down: :func:`hull_margins` ``(..., E)`` N m of the split ``wrenches`` at the feet's
+    support centres ``(..., 2, 3)`` and polygons ``corners (..., 2, 4, 3)`` with
+    ``down (..., 2)`` bool, which pairs are hull edges ``(..., E)``, and the total normal
+    force ``(...)`` N. Linear in the wrench: the pressure's first moment is each foot's
+    normal force at its centre plus its pressure moment."""
+    points, valid = support_points(corners, down)
+    hull = support_hull(points, valid)
+    normal = wrenches.force[..., 1]
+    moment = (normal[..., None] * centres[..., [0, 2]] + wrenches.pressure_moment[..., [0, 2]]).sum(
+        -2
+    )
+    total = normal.sum(-1)
+    return hull_margins(hull, moment, total), hull.on_hull, total
+
+
 def support_points(corners: Tensor, down: Tensor) -> tuple[Tensor, Tensor]:
     """The support polygons' corners ``(..., 2, 4, 3)`` of both feet as ground points
     ``(..., 8, 2)`` (x, z) and which belong to a foot down ``(..., 8)`` from ``down

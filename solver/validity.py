@@ -49,11 +49,9 @@ from solver.ground import (
     FootWrenches,
     above_feet,
     foot_geometry,
-    hull_margins,
     lifted_support,
     split_ground_wrench,
-    support_hull,
-    support_points,
+    support_margins,
 )
 from solver.kinematics import local_rotations
 from solver.motion import Motion
@@ -263,17 +261,14 @@ def frame_inverse_dynamics(
     return inverse_dynamics(body, q, qd, qdd, relative=frame_relative_motion(motion, cutoff_hz))
 
 
-def _support_margin(split: FootWrenches, corners: Tensor, down: Tensor) -> Tensor:
+def _support_margin(split: FootWrenches, centres: Tensor, corners: Tensor, down: Tensor) -> Tensor:
     """Metres ``(T,)``: the total centre of pressure's signed distance inside the
-    support polygon of the feet down (``corners (T, 2, 4, 3)``, ``down (T, 2)``); nan
-    where no foot pushes."""
-    points, valid = support_points(corners, down)
-    hull = support_hull(points, valid)
-    normal = split.force[..., 1]
-    moment = (normal[..., None] * split.cop[..., [0, 2]]).sum(-2)
-    total = normal.sum(-1)
-    margins = hull_margins(hull, moment, total) / torch.where(total > 0, total, 1.0)[:, None]
-    inside = torch.where(hull.on_hull, margins, torch.full_like(margins, math.inf))
+    support polygon of the feet down (:func:`solver.ground.support_margins`; centres
+    ``(T, 2, 3)``, ``corners (T, 2, 4, 3)``, ``down (T, 2)``); nan where no foot
+    pushes."""
+    margins, on_hull, total = support_margins(split, centres, corners, down)
+    margins = margins / torch.where(total > 0, total, 1.0)[:, None]
+    inside = torch.where(on_hull, margins, torch.full_like(margins, math.inf))
     margin = inside.min(dim=-1).values
     return torch.where((total > 0) & torch.isfinite(margin), margin, math.nan)
 
@@ -345,7 +340,7 @@ def validity_metrics(
     )
     normal = split.force[..., 1]
     active = down & stance[:, None]
-    margin = _support_margin(split, corners, down)
+    margin = _support_margin(split, centres, corners, down)
     return ValidityReport(
         flight_force_pct=_max(result.root_force.norm(dim=-1)[in_flight]) / weight * 100,
         flight_torque_pct=_max(about_com.norm(dim=-1)[in_flight]) / weight * 100,
