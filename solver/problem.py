@@ -64,7 +64,7 @@ import hashlib
 import json
 import math
 from collections.abc import Mapping
-from dataclasses import dataclass, replace
+from dataclasses import dataclass, field, replace
 
 import numpy as np
 import torch
@@ -97,6 +97,9 @@ from solver.rotation import (
     euler_alternative,
     euler_to_matrix,
     matrix_to_euler,
+    matrix_to_quaternion,
+    quaternion_power,
+    quaternion_to_matrix,
     rotation_rates,
 )
 from solver.selection import select_basis_clips
@@ -1361,7 +1364,7 @@ def ancestor_transforms(
 
 
 def _unwrap_in_time(angles: Tensor) -> Tensor:
-    """Remove 2 pi jumps between consecutive samples of ``angles (B, S, 3)``, keeping the
+    """Remove 2 pi jumps between consecutive samples of ``angles (B, S, ..., 3)``, keeping the
     first sample: an angle crossing +-pi must not read as a turn the other way."""
     two_pi = 2 * math.pi
     step = angles[:, 1:] - angles[:, :-1]
@@ -1408,14 +1411,84 @@ def foot_frames(
     return pivot_world - (R_foot @ pivot)[..., 0], R_foot
 
 
+def _faded(problem: Problem, sides: list[int], stance: Tensor, end: int) -> tuple[Tensor, Tensor]:
+    """What each sample takes of the stance ``end`` (0: before, 1: after) of the legs
+    ``sides`` (one per column ``J`` of ``stance (B, S, J, ...)``): that stance sample's
+    values ``(B, S, J, ...)`` and the fade weights ``(S, J)`` (:func:`blend_layout`)."""
+    index = problem.blend_index[end][:, sides]  # (S, J)
+    shape = (stance.shape[0], *index.shape, *stance.shape[3:])
+    spread = index.reshape(1, *index.shape, *([1] * (stance.dim() - 3))).expand(shape)
+    weight = problem.blend_weight[end][:, sides].to(stance.dtype)
+    return stance.gather(1, spread), weight
+
+
+def _blended_angles(problem: Problem, sides: list[int], pca: Tensor, ik: Tensor) -> Tensor:
+    """Hinges' angles ``(B, S, J, 3)``: the IK's ``ik`` in stance, in the air the space's
+    ``pca`` plus the stances' corrections faded (:func:`blend_layout`)."""
+    blended = pca
+    for end in range(2):  # the stances before and after
+        stance, weight = _faded(problem, sides, ik - pca, end)
+        blended = blended + weight[..., None] * stance
+    return blended
+
+
+def _blended_rotations(problem: Problem, sides: list[int], pca: Tensor, ik: Tensor) -> Tensor:
+    """Joints' rotations ``(B, S, J, 3, 3)``: the IK's ``ik`` in stance, in the air the
+    space's ``pca`` turned by the stances' corrections ``pca^T ik``, each scaled to its
+    fade weight (:func:`blend_layout`) about its own axis.
+
+    Why in rotations, not Euler angles: the IK's triple is the one nearest the space's,
+    and where the two triples of a rotation are about as near (a hip flexed to its
+    order's gimbal lock) the choice flips, which the stance sample does not feel (the
+    same rotation) but a fraction of the difference carried into the air does: on the 2 s
+    jump a flip at touchdown moved the flight's last samples' thigh and their torques by
+    523 N m under a change of 1e-8 in one unknown, and stage 2's line search stalled.
+    """
+    correction = matrix_to_quaternion(pca.transpose(-1, -2) @ ik)
+    blended = pca
+    for end in range(2):  # the stances before and after
+        stance, weight = _faded(problem, sides, correction, end)
+        blended = blended @ quaternion_to_matrix(quaternion_power(stance, weight))
+    return blended
+
+
+@dataclass(frozen=True)
+class _LegJoints:
+    """IK-driven joints of the legs down, gathered to be blended in one pass: per joint
+    its leg, its channel indices ``(3,)`` and the IK's rotation ``(B, S, 3, 3)`` or, for
+    a hinge knee, channels ``(B, S, 3)``."""
+
+    sides: list[int] = field(default_factory=list)
+    channels: list[list[int]] = field(default_factory=list)
+    targets: list[Tensor] = field(default_factory=list)
+
+
+def _blend_legs(problem: Problem, q: Tensor, joints: _LegJoints, order: str | None) -> Tensor:
+    """``q (B, S, C)`` with the ``joints``' channels blended: hinges (``order`` None) or
+    rotations whose channels are in Euler ``order``."""
+    if not joints.sides:
+        return q
+    idx = torch.tensor(joints.channels)  # (J, 3)
+    pca = q[..., idx]  # (B, S, J, 3)
+    ik = torch.stack(joints.targets, dim=2)
+    if order is None:
+        blended = _blended_angles(problem, joints.sides, pca, ik)
+    else:
+        rotation = _blended_rotations(problem, joints.sides, euler_to_matrix(pca, order), ik)
+        blended = _unwrap_in_time(_nearest_euler(matrix_to_euler(rotation, order), pca, order))
+    return q.index_copy(-1, idx.flatten(), blended.flatten(-2))
+
+
 def _legs_by_ik(
     problem: Problem, q: Tensor, swivel: Tensor, pitch: Tensor
 ) -> tuple[Tensor, Tensor, Tensor]:
-    """Leg angles by IK where the foot is down (Section 4.2), and the IK correction of the
-    nearest stance fading out in the air (:data:`BLEND_TIME`)."""
+    """Leg angles by IK where the foot is down (Section 4.2), and the IK corrections of
+    the stances before and after fading out in the air (:data:`BLEND_TIME`)."""
     skeleton = problem.skeleton
     hips = ancestor_transforms(skeleton, q, [leg.hip for leg in problem.legs])
     violations, excesses = [], []
+    hinges = _LegJoints()
+    rotations: dict[str, _LegJoints] = {}
     for side, leg in enumerate(problem.legs):
         down = problem.down[:, side]
         if not bool(down.any()):
@@ -1432,19 +1505,15 @@ def _legs_by_ik(
             (leg.knee, solution.knee),
             (leg.ankle, solution.ankle),
         ):
-            idx = list(skeleton.rotation_channel_indices(joint))
             order = skeleton.rotation_order(joint)
-            pca = q[..., idx]
             if joint == leg.knee and leg.knee_channel is not None:
-                angles = _hinge_channels(order, leg.knee_channel, leg.knee_axis, solution.flexion)
+                group = hinges
+                R = _hinge_channels(order, leg.knee_channel, leg.knee_axis, solution.flexion)
             else:
-                angles = _unwrap_in_time(_nearest_euler(matrix_to_euler(R, order), pca, order))
-            correction = angles - pca
-            blended = pca
-            for end in range(2):  # the stances before and after
-                stance = correction.index_select(1, problem.blend_index[end, :, side])
-                blended = blended + problem.blend_weight[end, :, side, None].to(q.dtype) * stance
-            q = q.index_copy(-1, torch.tensor(idx), blended)
+                group = rotations.setdefault(order, _LegJoints())
+            group.sides.append(side)
+            group.channels.append(list(skeleton.rotation_channel_indices(joint)))
+            group.targets.append(R)
         violations.append(
             torch.where(
                 down[None, :], solution.reach_excess, -torch.ones_like(solution.reach_excess)
@@ -1452,4 +1521,7 @@ def _legs_by_ik(
         )
         excess = solution.flexion - problem.knee_limit[side]
         excesses.append(torch.where(down[None, :], excess, torch.zeros_like(excess)))
+    q = _blend_legs(problem, q, hinges, None)
+    for order, group in rotations.items():
+        q = _blend_legs(problem, q, group, order)
     return q, torch.stack(violations, dim=-1), torch.stack(excesses, dim=-1)

@@ -180,6 +180,24 @@ def quaternion_to_matrix(q: Tensor) -> Tensor:
     return torch.stack(rows, dim=-1).reshape((*q.shape[:-1], 3, 3))
 
 
+def quaternion_power(q: Tensor, t: Tensor) -> Tensor:
+    """``q^t``: the rotation of unit quaternion ``q`` scaled to ``t`` of its angle about
+    the same axis (``slerp(1, q, t)`` along the shorter arc), differentiable at ``q = 1``.
+
+    q: ``(..., 4)``; t: ``(...)`` -> ``(..., 4)``. The half angle comes from ``atan2``,
+    well conditioned at small angles where ``acos`` of the scalar part is not.
+    """
+    q = torch.where(q[..., :1] < 0.0, -q, q)
+    w, v = q[..., 0], q[..., 1:]
+    sin_half = torch.sqrt((v * v).sum(-1).clamp_min(1e-300))
+    half = torch.atan2(sin_half, w)
+    small = half < 1e-6
+    safe = torch.where(small, torch.ones_like(half), half)
+    # sin(t phi) / sin(phi) -> t at phi = 0, to O(phi^2)
+    ratio = torch.where(small, t, torch.sin(t * safe) / torch.sin(safe))
+    return torch.cat((torch.cos(t * half)[..., None], ratio[..., None] * v), dim=-1)
+
+
 def quaternion_slerp(q0: Tensor, q1: Tensor, t: Tensor) -> Tensor:
     """Spherical linear interpolation along the shorter arc.
 

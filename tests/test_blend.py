@@ -6,8 +6,13 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
+import torch
 
-from solver.problem import BLEND_TIME, blend_layout
+import solver.problem
+from schemas.spec import JobSpec
+from solver.database import MotionDatabase
+from solver.problem import BLEND_TIME, blend_layout, build_problem, trajectory
+from solver.rotation import euler_alternative
 
 RATE = 2000.0  # Hz: fine enough that a step shows against the smooth change
 
@@ -64,3 +69,28 @@ def test_before_a_feet_first_stance_only_that_stance_fades_in() -> None:
     assert (index[1, before, 1] == first).all() and (weight[0, before, 1] == 0.0).all()
     expected = np.exp(-(((times[first] - times[before]) / BLEND_TIME) ** 2))
     np.testing.assert_allclose(weight[1, before, 1], expected, rtol=0, atol=1e-15)
+
+
+def test_the_legs_rotations_do_not_depend_on_the_euler_triple_the_ik_reads(
+    db: MotionDatabase, jump_spec: JobSpec, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """Every rotation of the motion is the same whichever of a rotation's two Euler triples
+    the IK's angles take (near a gimbal lock the nearest one flips): the corrections
+    reach the air as rotations. Fading the triples' difference instead turned the
+    thighs of the samples beside a stance by up to pi times the fade weight."""
+    problem = build_problem(db, jump_spec)
+    generator = torch.Generator().manual_seed(1)
+    x = problem.initial + 0.02 * torch.randn(
+        problem.num_unknowns, generator=generator, dtype=torch.float64
+    )
+    near = trajectory(problem, x)
+    nearest = solver.problem._nearest_euler
+
+    def other(angles: torch.Tensor, reference: torch.Tensor, order: str) -> torch.Tensor:
+        return euler_alternative(nearest(angles, reference, order), order)
+
+    monkeypatch.setattr(solver.problem, "_nearest_euler", other)
+    far = trajectory(problem, x)
+    assert float((far.q - near.q).abs().max()) > 1.0  # the channels did change branch
+    torch.testing.assert_close(far.relative.rotation, near.relative.rotation, rtol=0, atol=1e-12)
+    torch.testing.assert_close(far.relative.alpha, near.relative.alpha, rtol=0, atol=1e-6)

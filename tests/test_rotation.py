@@ -24,6 +24,7 @@ from solver.rotation import (
     heading_angle,
     matrix_to_euler,
     matrix_to_quaternion,
+    quaternion_power,
     quaternion_slerp,
     quaternion_to_matrix,
     rotation_rates,
@@ -313,6 +314,30 @@ def test_slerp_matches_scipy(t: float) -> None:
         pair = Rotation.from_quat(np.stack((xyzw(q0[i]), xyzw(q1[i]))))
         ref = Slerp([0.0, 1.0], pair)([t]).as_matrix()[0]
         np.testing.assert_allclose(quaternion_to_matrix(ours[i]).numpy(), ref, atol=1e-12)
+
+
+@pytest.mark.parametrize("t", [0.0, 0.3, 1.0, 1.7])
+def test_quaternion_power_scales_the_rotation_vector(t: float) -> None:
+    """``q^t`` is the rotation of ``t`` times ``q``'s rotation vector (SciPy), ``q`` or
+    ``-q`` alike; near the identity included."""
+    q = random_quaternions(100, 9)
+    q[:10, 1:] *= 1e-9  # within a few nano-radians of the identity
+    q /= np.linalg.norm(q, axis=-1, keepdims=True)
+    vectors = Rotation.from_quat(xyzw(q)).as_rotvec()
+    ref = Rotation.from_rotvec(t * vectors).as_matrix()
+    for sign in (1.0, -1.0):
+        ours = quaternion_power(t64(sign * q), torch.full((100,), t, dtype=torch.float64))
+        np.testing.assert_allclose(quaternion_to_matrix(ours).numpy(), ref, atol=1e-12)
+
+
+def test_quaternion_power_has_its_derivatives_at_the_identity() -> None:
+    """Finite gradients against finite differences at and near ``q = 1`` (``acos`` of the
+    scalar part has none there)."""
+    for q in ([1.0, 0.0, 0.0, 0.0], [0.999, 0.02, -0.03, 0.01], [0.2, 0.5, -0.6, 0.59]):
+        q0 = t64(q) / t64(q).norm()
+        x = torch.cat((q0, t64([0.4]))).requires_grad_(True)
+        power = lambda x: quaternion_power(x[:4], x[4])  # noqa: E731
+        assert torch.autograd.gradcheck(power, (x,), eps=1e-7, atol=1e-6)
 
 
 def test_slerp_midpoint_halves_the_angle() -> None:
