@@ -113,7 +113,10 @@ class StageEvaluator:
     def __init__(self, problem: Problem, stage: int) -> None:
         self.problem = problem
         self.stage = stage
-        self._key: tuple[int, int] | None = None
+        # The point itself, not its id(): a point freed while its graph lives on (``x``
+        # computed from the optimizer's variables) can hand its id to the next point,
+        # which then read the old point's values, with no gradient for the new one.
+        self._point: tuple[Tensor, int] | None = None
         self._value: (
             tuple[Trajectory, InverseDynamicsResult, ObjectiveTerms, Constraints] | None
         ) = None
@@ -121,14 +124,14 @@ class StageEvaluator:
     def evaluate(
         self, x: Tensor
     ) -> tuple[Trajectory, InverseDynamicsResult, ObjectiveTerms, Constraints]:
-        key = (id(x), x._version)
-        if key != self._key or self._value is None:
+        fresh = self._point is None or self._point[0] is not x or self._point[1] != x._version
+        if fresh or self._value is None:
             motion = trajectory(self.problem, x)
             dynamics = evaluate_dynamics(self.problem, motion)
             ground = stance_ground(self.problem, dynamics, motion.pitch)
             terms = objective_terms(self.problem, motion, dynamics, ground)
             cons = constraints(self.problem, x, motion, dynamics, self.stage, ground)
-            self._key, self._value = key, (motion, dynamics, terms, cons)
+            self._point, self._value = (x, x._version), (motion, dynamics, terms, cons)
         return self._value
 
     def fun(self, x: Tensor) -> Tensor:

@@ -234,6 +234,26 @@ def test_evaluator_computes_each_point_once(db: MotionDatabase, spec: JobSpec) -
     assert x.grad is not None and bool(torch.isfinite(x.grad).all())
 
 
+def test_evaluator_never_reads_another_points_values(db: MotionDatabase, spec: JobSpec) -> None:
+    """Points computed from the optimizer's variables (``x = scale z``) are freed once
+    evaluated while their graphs live on in the evaluator, so the next point may get the
+    same ``id()``: each must still get its own objective and a gradient."""
+    problem = build_problem(db, spec)
+    evaluator = StageEvaluator(problem, stage=1)
+    x = problem.initial * 1.0
+    evaluator.fun(x)
+    for step in range(1, 12):
+        z = (problem.initial + 1e-3 * step).requires_grad_(True)
+        del x  # freed last, so the next tensor made takes its place (CPython)
+        x = z * 1.0
+        value = evaluator.fun(x)
+        with torch.no_grad():
+            alone = StageEvaluator(problem, stage=1).fun(z.detach())
+        assert float(value.detach()) == float(alone)
+        (grad,) = torch.autograd.grad(value.sum(), z)
+        assert bool(grad.abs().sum() > 0)
+
+
 def test_a_short_solve_improves_on_the_initial_guess(db: MotionDatabase, spec: JobSpec) -> None:
     """Two short stages under a time limit: the objective and the stage-1 violation
     fall below the initial guess's, and the motion comes out as BVH at the spec's rate."""
