@@ -238,6 +238,12 @@ class SolverOptions(_Model):
     fixed_mean: bool = Field(
         default=False, description="keep Qm at the basis mean instead of solving it"
     )
+    scale_unknowns: bool = Field(
+        default=True,
+        description="solve for the unknowns divided by typical magnitudes from their "
+        "curvature at the initial guess, so that none is much stiffer than the median "
+        "(solver.synthesis.unknown_scale)",
+    )
 
 
 class JobSpec(_Model):

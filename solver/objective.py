@@ -140,3 +140,37 @@ def objective_terms(
     GP = ((motion.coefficients**2 / variances).sum(-1) * dt).sum(-1)
     w = problem.spec.weights
     return ObjectiveTerms(GT, GA, GP, w.torque * GT + w.acceleration * GA + w.prior * GP)
+
+
+def objective_residuals(
+    problem: Problem,
+    motion: Trajectory,
+    dynamics: InverseDynamicsResult,
+    ground: StanceGround | None = None,
+) -> Tensor:
+    """``r (B, R)`` with ``G = sum r^2`` (:func:`objective_terms`' total): each torque,
+    acceleration and prior entry times the square root of its weight and its sample's
+    quadrature weight. The objective is a sum of squares, so ``2 J^T J`` of these is
+    its Gauss-Newton Hessian."""
+    dt = sample_weights(problem, motion.timing)  # (B, S) seconds per sample
+    weight_metre = problem.body.total_mass * G
+    if ground is None:
+        ground = stance_ground(problem, dynamics, motion.pitch)
+    w = problem.spec.weights
+    torque = actuated_torques(problem, dynamics, ground.wrenches) / weight_metre
+    root = motion.qdd[..., :3] / G
+    angular = motion.relative.alpha / G
+    variances = torch.tensor(problem.basis.eigenvalues[: problem.d], dtype=motion.q.dtype)
+    prior = motion.coefficients / variances.sqrt()
+    parts = [
+        (torque, w.torque),
+        (root, w.acceleration),
+        (angular, w.acceleration),
+        (prior, w.prior),
+    ]
+    scaled = [
+        (value * (weight * dt).sqrt().reshape(*dt.shape, *[1] * (value.dim() - 2))).flatten(1)
+        for value, weight in parts
+        if weight > 0  # (the square root of a zero weight has no derivative)
+    ]
+    return torch.cat(scaled, dim=1) if scaled else dt[:, :0]

@@ -4,7 +4,9 @@ The paper's Section 4 as a whole: build each job's low-dimensional problem
 (:mod:`solver.problem`), minimize Equation 5 (:mod:`solver.objective`) under the
 constraints of Section 4.3 (:mod:`solver.constraints`) with the batched optimizer, in
 two stages as the paper found best: first without the aggregate-force constraints,
-then with them, started from stage 1's motion.
+then with them, started from stage 1's motion. The optimizer works on the unknowns
+divided by typical magnitudes from their curvature at the initial guess
+(:func:`unknown_scale`), since the IK makes a few of them far stiffer than the rest.
 """
 
 from __future__ import annotations
@@ -27,6 +29,7 @@ from solver.objective import (
     ObjectiveTerms,
     actuated_torques,
     evaluate_dynamics,
+    objective_residuals,
     objective_terms,
     stance_ground,
 )
@@ -59,6 +62,8 @@ from solver.timing import nominal_times
 # violation after 2000 iterations; from 1e3 it was at 5e-4, from 1e4 feasible (5e-5)
 # after 3000 but at a higher objective.
 INITIAL_PENALTY = 1e3
+# Reverse passes that estimate the curvature of each unknown (curvature_diagonal).
+CURVATURE_PROBES = 16
 
 
 @dataclass(frozen=True)
@@ -292,6 +297,42 @@ class _Stops:
         return "time_limit" if status == "cancelled" and not self.cancelled[job] else status
 
 
+def curvature_diagonal(problem: Problem, probes: int = CURVATURE_PROBES) -> Tensor:
+    """``(B', N)``: the diagonal of the objective's Gauss-Newton Hessian ``2 J^T J`` at
+    the initial guess (``J``: the Jacobian of :func:`solver.objective.objective_residuals`),
+    estimated from ``probes`` reverse passes: for a random sign vector ``u``,
+    ``E[(J^T u)_j^2] = sum_i J_ij^2`` (Bekas, Kokiopoulou & Saad 2007). The draws are the
+    same for every job, so a job gets the same estimate alone and in a batch."""
+    x = problem.initial.clone().requires_grad_(True)
+    motion = trajectory(problem, x)
+    residuals = objective_residuals(problem, motion, evaluate_dynamics(problem, motion))
+    generator = torch.Generator().manual_seed(0)
+    total = torch.zeros_like(x)
+    for k in range(probes):
+        signs = torch.randint(0, 2, (residuals.shape[1],), generator=generator) * 2 - 1
+        cotangent = signs.to(residuals.dtype).expand_as(residuals)
+        (column,) = torch.autograd.grad(residuals, x, cotangent, retain_graph=k + 1 < probes)
+        total = total + column * column
+    return 2.0 * total.detach() / probes
+
+
+def unknown_scale(problem: Problem) -> Tensor:
+    """``(B', N)`` typical magnitudes of the unknowns for the optimizer
+    (``OptimizerOptions.variable_scale``): ``sqrt(median c / c_j)`` for the unknowns
+    whose curvature ``c_j`` (:func:`curvature_diagonal`) is above the job's median, 1
+    for the rest, so that no unknown is much stiffer than the typical one.
+
+    Why: through the legs' IK the root's control points near a stance on nearly straight
+    knees move the knee angles 17 rad per metre, and the squared accelerations make
+    them the stiffest unknowns by far: on the 2 s jump the stage-1 Hessian's largest
+    eigenvalue, 1.5e5 (the shins' accelerations at the start), is 1e4 times its median
+    |eigenvalue|; with these scales (the exact diagonal there) 19 times.
+    """
+    curvature = curvature_diagonal(problem).clamp_min(1e-300)
+    reference = curvature.median(dim=1, keepdim=True).values
+    return (reference / curvature).sqrt().clamp(max=1.0)
+
+
 def solve_batch(
     problems: list[Problem],
     callback: Callable[[JobProgress], None] | None = None,
@@ -311,6 +352,7 @@ def solve_batch(
     stages = (1, 2) if solver.two_stages else (2,)
     stops = _Stops(problems, should_stop)
     x = stack.initial.clone()
+    scale = unknown_scale(stack) if solver.scale_unknowns else None
     warm: WarmStart | None = None
     reports: list[list[StageReport]] = [[] for _ in problems]
     for stage in stages:
@@ -322,6 +364,7 @@ def solve_batch(
             initial_penalty=INITIAL_PENALTY,
             inner_solver=solver.inner_solver,
             max_cg_iterations=solver.max_cg_iterations,
+            variable_scale=scale,
             should_stop=stops,
         )
         on_progress = None if callback is None else _progress_callback(callback, stage, stages)
