@@ -1441,8 +1441,9 @@ def _blended_rotations(problem: Problem, sides: list[int], pca: Tensor, ik: Tens
     and where the two triples of a rotation are about as near (a hip flexed to its
     order's gimbal lock) the choice flips, which the stance sample does not feel (the
     same rotation) but a fraction of the difference carried into the air does: on the 2 s
-    jump a flip at touchdown moved the flight's last samples' thigh and their torques by
-    523 N m under a change of 1e-8 in one unknown, and stage 2's line search stalled.
+    jump a flip at touchdown turned the flight's last samples' thigh and moved the root's
+    residual torque there by 523 N m under a change of 1e-8 in one unknown, and stage 2's
+    line search stalled.
     """
     correction = matrix_to_quaternion(pca.transpose(-1, -2) @ ik)
     blended = pca
