@@ -119,6 +119,41 @@ def actuated_torques(
     return actuated
 
 
+@dataclass(frozen=True)
+class _Integrands:
+    """What Equations 6-8 integrate, per sample: torques ``(B, S, L, 3)`` in body weight
+    x 1 m, root acceleration ``(B, S, 3)`` in g, angular accelerations ``(B, S, R, 3)``
+    in g per metre, the PCA coefficients ``(B, S, d)`` and the basis eigenvalues
+    ``(d,)`` of the prior, and the samples' quadrature weights ``dt (B, S)`` seconds."""
+
+    torque: Tensor
+    root: Tensor
+    angular: Tensor
+    coefficients: Tensor
+    variances: Tensor
+    dt: Tensor
+
+
+def _integrands(
+    problem: Problem,
+    motion: Trajectory,
+    dynamics: InverseDynamicsResult,
+    ground: StanceGround | None,
+) -> _Integrands:
+    if ground is None:
+        ground = stance_ground(problem, dynamics, motion.pitch)
+    weight_metre = problem.body.total_mass * G
+    variances = torch.tensor(problem.basis.eigenvalues[: problem.d], dtype=motion.q.dtype)
+    return _Integrands(
+        torque=actuated_torques(problem, dynamics, ground.wrenches) / weight_metre,
+        root=motion.qdd[..., :3] / G,
+        angular=motion.relative.alpha / G,
+        coefficients=motion.coefficients,
+        variances=variances,
+        dt=sample_weights(problem, motion.timing),
+    )
+
+
 def objective_terms(
     problem: Problem,
     motion: Trajectory,
@@ -127,17 +162,10 @@ def objective_terms(
 ) -> ObjectiveTerms:
     """Equations 5-8 for a batch of trajectories (``ground``: :func:`stance_ground` of
     them, when already computed)."""
-    dt = sample_weights(problem, motion.timing)  # (B, S) seconds per sample
-    weight_metre = problem.body.total_mass * G
-    if ground is None:
-        ground = stance_ground(problem, dynamics, motion.pitch)
-    torque = actuated_torques(problem, dynamics, ground.wrenches) / weight_metre
-    GT = ((torque * torque).sum((-1, -2)) * dt).sum(-1)
-    root = motion.qdd[..., :3] / G
-    angular = motion.relative.alpha / G  # (B, S, R, 3) per metre
-    GA = (((root**2).sum(-1) + (angular**2).sum((-1, -2))) * dt).sum(-1)
-    variances = torch.tensor(problem.basis.eigenvalues[: problem.d], dtype=motion.q.dtype)
-    GP = ((motion.coefficients**2 / variances).sum(-1) * dt).sum(-1)
+    f = _integrands(problem, motion, dynamics, ground)
+    GT = ((f.torque * f.torque).sum((-1, -2)) * f.dt).sum(-1)
+    GA = (((f.root**2).sum(-1) + (f.angular**2).sum((-1, -2))) * f.dt).sum(-1)
+    GP = ((f.coefficients**2 / f.variances).sum(-1) * f.dt).sum(-1)
     w = problem.spec.weights
     return ObjectiveTerms(GT, GA, GP, w.torque * GT + w.acceleration * GA + w.prior * GP)
 
@@ -152,25 +180,17 @@ def objective_residuals(
     acceleration and prior entry times the square root of its weight and its sample's
     quadrature weight. The objective is a sum of squares, so ``2 J^T J`` of these is
     its Gauss-Newton Hessian."""
-    dt = sample_weights(problem, motion.timing)  # (B, S) seconds per sample
-    weight_metre = problem.body.total_mass * G
-    if ground is None:
-        ground = stance_ground(problem, dynamics, motion.pitch)
+    f = _integrands(problem, motion, dynamics, ground)
     w = problem.spec.weights
-    torque = actuated_torques(problem, dynamics, ground.wrenches) / weight_metre
-    root = motion.qdd[..., :3] / G
-    angular = motion.relative.alpha / G
-    variances = torch.tensor(problem.basis.eigenvalues[: problem.d], dtype=motion.q.dtype)
-    prior = motion.coefficients / variances.sqrt()
     parts = [
-        (torque, w.torque),
-        (root, w.acceleration),
-        (angular, w.acceleration),
-        (prior, w.prior),
+        (f.torque, w.torque),
+        (f.root, w.acceleration),
+        (f.angular, w.acceleration),
+        (f.coefficients / f.variances.sqrt(), w.prior),
     ]
     scaled = [
-        (value * (weight * dt).sqrt().reshape(*dt.shape, *[1] * (value.dim() - 2))).flatten(1)
+        (value * (weight * f.dt).sqrt().reshape(*f.dt.shape, *[1] * (value.dim() - 2))).flatten(1)
         for value, weight in parts
         if weight > 0  # (the square root of a zero weight has no derivative)
     ]
-    return torch.cat(scaled, dim=1) if scaled else dt[:, :0]
+    return torch.cat(scaled, dim=1) if scaled else f.dt[:, :0]
