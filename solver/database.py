@@ -19,6 +19,7 @@ from __future__ import annotations
 import csv
 import hashlib
 import json
+import math
 import os
 import tempfile
 from collections.abc import Iterable, Mapping
@@ -33,9 +34,10 @@ from solver.bvh import BVHError, read_bvh
 from solver.contacts import ContactPhase, contact_phases
 from solver.kinematics import end_site_positions, forward_kinematics
 from solver.motion import Motion
+from solver.preprocess import continue_half_turns
 from solver.skeleton import Skeleton
 
-INDEX_VERSION = 2
+INDEX_VERSION = 3
 CMU_ASF_UNIT = 0.0254 / 0.45  # metres per CMU ASF length unit ("length 0.45", inches)
 ASSUMED_STANDING_HEIGHT = 1.70  # metres, to guess the unit of an unknown skeleton
 
@@ -389,7 +391,8 @@ def load_amc(
     path: Path, clip_id: str, asf: Path | None = None, fps: float | None = None
 ) -> CorrectedClip:
     """An AMC clip on its ASF skeleton (the folder's, unless given) at ``fps``, else the
-    known rate of the clip (:data:`AMC_RATE_CORRECTIONS`), else CMU's 120, in SI units."""
+    known rate of the clip (:data:`AMC_RATE_CORRECTIONS`), else CMU's 120, in SI units,
+    its joints' half-turn flips undone."""
     correction = AMC_RATE_CORRECTIONS.get(clip_id)
     if fps is not None:
         note = f"frame rate {fps:g} fps, as given"
@@ -397,8 +400,21 @@ def load_amc(
         fps, note = correction.fps, f"frame rate set to {correction.fps:g} fps: {correction.reason}"
     else:
         fps, note = AMC_FPS, f"AMC files carry no frame rate: CMU's {AMC_FPS:g} fps assumed"
-    motion = read_asf_amc(asf if asf is not None else paired_asf(path), path, fps)
-    return CorrectedClip(motion, AMC_CONVENTION, (note,), motion.num_frames, motion.frame_time)
+    raw = read_asf_amc(asf if asf is not None else paired_asf(path), path, fps)
+    motion, flips = _without_flips(raw)
+    return CorrectedClip(motion, AMC_CONVENTION, (note, *flips), raw.num_frames, raw.frame_time)
+
+
+def _without_flips(motion: Motion) -> tuple[Motion, tuple[str, ...]]:
+    """The motion with its joints' half-turn flips undone
+    (:func:`~solver.preprocess.continue_half_turns`), and a note per flip."""
+    repaired, flips = continue_half_turns(motion)
+    notes = tuple(
+        f"{f.joint} flipped by {math.degrees(f.angle):.0f} deg at frame {f.frame}: "
+        "turned back from there on"
+        for f in flips
+    )
+    return repaired, notes
 
 
 def load_corrected(
@@ -406,7 +422,7 @@ def load_corrected(
 ) -> CorrectedClip:
     """Read a BVH (or AMC, :func:`load_amc`) file and apply what is known of its
     convention and clip id: SI lengths, T-pose frame and the frames blended in from it
-    dropped, known frame-rate errors fixed."""
+    dropped, known frame-rate errors fixed, joints' half-turn flips undone."""
     if path.suffix.lower() == ".amc":
         return load_amc(path, clip_id)
     raw = read_bvh(path)
@@ -428,6 +444,8 @@ def load_corrected(
     if correction is not None:
         motion = motion.replace(frame_time=1.0 / correction.fps)
         notes.append(f"frame rate set to {correction.fps:g} fps: {correction.reason}")
+    motion, flips = _without_flips(motion)
+    notes.extend(flips)
     return CorrectedClip(motion, convention, tuple(notes), raw.num_frames, raw.frame_time)
 
 

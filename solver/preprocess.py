@@ -10,6 +10,7 @@ motion.
 from __future__ import annotations
 
 import math
+from dataclasses import dataclass
 
 import numpy as np
 import torch
@@ -28,6 +29,11 @@ from solver.rotation import (
 from solver.skeleton import FloatArray, Skeleton
 
 TWO_PI = 2.0 * math.pi
+# Radians between two frames beyond which a joint has flipped (continue_half_turns):
+# half a turn less a frame's real motion. Outside such flips the database's fastest
+# turns in a frame are 127-131 degrees, the toes and feet of the two acrobatic takes,
+# glitches too but ones that come back over several frames, which this leaves alone.
+HALF_TURN_THRESHOLD = math.radians(150.0)
 
 
 def _nearest_equivalent(angles: FloatArray, reference: FloatArray) -> FloatArray:
@@ -160,6 +166,116 @@ def _rotation_angle_between(q0: torch.Tensor, q1: torch.Tensor) -> torch.Tensor:
     """Angle in radians of the relative rotation of unit quaternions ``(..., 4)``."""
     dot = (q0 * q1).sum(-1).abs().clamp(max=1.0)
     return 2.0 * torch.acos(dot)
+
+
+@dataclass(frozen=True)
+class Flip:
+    """A joint's frame that turned half a turn about its own bone between two frames:
+    joint name, the first frame after the turn, and the turn's angle in radians."""
+
+    joint: str
+    frame: int
+    angle: float
+
+
+def _half_turn(axis: FloatArray) -> torch.Tensor:
+    """``(3, 3)`` rotation by pi about the unit vector along ``axis``: ``2 u u^T - I``."""
+    u = torch.tensor(axis, dtype=torch.float64)
+    u = u / u.norm()
+    return 2.0 * torch.outer(u, u) - torch.eye(3, dtype=torch.float64)
+
+
+def _bone_axes(skeleton: Skeleton, joint: int) -> list[FloatArray]:
+    """Directions, in the joint's frame, of the bones it carries (to each child joint
+    and end site) that have a length."""
+    offsets = [skeleton.offsets[c] for c in skeleton.children(joint)]
+    offsets += [np.asarray(e.offset) for e in skeleton.end_sites_of(joint)]
+    return [np.asarray(o, dtype=np.float64) for o in offsets if np.linalg.norm(o) > 1e-9]
+
+
+def _untwisted(
+    R: torch.Tensor, axes: list[FloatArray], threshold: float
+) -> tuple[torch.Tensor, list[tuple[int, float]]]:
+    """Per frame the joint's corrections ``X_t (T, 3, 3)`` (identity or a half turn about
+    one of ``axes``) such that ``R_t X_t`` never turns more than ``threshold`` between
+    frames where a half turn about a bone explains the turn, and the flips found
+    ``(frame, angle)``. R: ``(T, 3, 3)`` the joint's local rotations."""
+    T = R.shape[0]
+    identity = torch.eye(3, dtype=R.dtype)
+    candidates = [identity, *(_half_turn(a) for a in axes)]
+    X = identity.expand(T, 3, 3).clone()
+    flips: list[tuple[int, float]] = []
+    current = identity
+    for t in range(1, T):
+        previous = R[t - 1] @ X[t - 1]
+        step = _matrix_angle(previous, R[t] @ current)
+        if step > threshold:
+            turns = [_matrix_angle(previous, R[t] @ c) for c in candidates]
+            best = int(np.argmin(turns))
+            if turns[best] < math.pi - threshold:
+                current = candidates[best]
+                flips.append((t, step))
+        X[t] = current
+    return X, flips
+
+
+def _matrix_angle(A: torch.Tensor, B: torch.Tensor) -> float:
+    """Angle in radians of the rotation between ``(3, 3)`` rotations ``A`` and ``B``."""
+    cosine = 0.5 * (float(torch.trace(A.transpose(-1, -2) @ B)) - 1.0)
+    return math.acos(min(1.0, max(-1.0, cosine)))
+
+
+def continue_half_turns(
+    motion: Motion, threshold: float = HALF_TURN_THRESHOLD
+) -> tuple[Motion, tuple[Flip, ...]]:
+    """Undo the half turns of joints' frames about their own bones.
+
+    Markers along a bone do not tell its twist from the twist half a turn away, and the
+    solver that turned the CMU acrobatics' markers into angles sometimes took the other
+    one and kept it: 88_01's left foot turns 176 degrees about its bone in one frame and
+    stays so for the take's last 126 frames, upside down, its toes where they were. No
+    segment turns that far in a frame, so where a joint's local rotation turns more than
+    ``threshold`` radians between frames and a half turn about one of its bones (to a
+    child or end site) brings the turn under ``pi - threshold``, that half turn is taken
+    back from there on, up to the next such flip. The children keep their local
+    rotations, so they turn with it (88_01's toes, which the foot's flip did not carry,
+    come back by themselves over a few frames; a wrist's flip of the side flip 90_08 did
+    carry its hand). A flip that comes back ends the correction. Other fast turns are
+    left alone. Returns the repaired motion and the flips found (the motion itself when
+    there are none).
+    """
+    skeleton = motion.skeleton
+    if motion.num_frames < 2:
+        return motion, ()
+    R = local_rotations(skeleton, motion.channels_tensor())  # (T, J, 3, 3)
+    turn = _rotation_angle_between(matrix_to_quaternion(R[:-1]), matrix_to_quaternion(R[1:]))
+    values = np.array(motion.channels, copy=True)
+    flips: list[Flip] = []
+    for j in torch.nonzero((turn > threshold).any(0)).flatten().tolist():
+        if len(skeleton.rotation_channel_indices(j)) != 3:
+            continue
+        X, found = _untwisted(R[:, j], _bone_axes(skeleton, j), threshold)
+        if found:
+            flips.extend(Flip(skeleton.names[j], t, angle) for t, angle in found)
+            moved = ~torch.isclose(X, torch.eye(3, dtype=X.dtype)).flatten(1).all(-1)
+            _write_rotations(skeleton, j, values, R[:, j] @ X, moved)
+    if not flips:
+        return motion, ()
+    return motion.replace(channels=values), tuple(flips)
+
+
+def _write_rotations(
+    skeleton: Skeleton, joint: int, values: FloatArray, R: torch.Tensor, frames: torch.Tensor
+) -> None:
+    """Write rotations ``R (T, 3, 3)`` of ``joint`` into ``values (T, C)`` at the
+    ``frames (T,)`` where they changed, each frame's Euler triple the nearest to the
+    frame before it."""
+    idx = list(skeleton.rotation_channel_indices(joint))
+    order = skeleton.rotation_order(joint)
+    angles = matrix_to_euler(R, order).numpy()
+    for t in torch.nonzero(frames).flatten().tolist():
+        reference = values[t - 1, idx] if t > 0 else values[t, idx]
+        values[t, idx] = closest_euler(angles[t], reference, order)
 
 
 def remove_rotation_spikes(motion: Motion, threshold: float = math.radians(30.0)) -> Motion:

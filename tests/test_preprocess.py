@@ -1,4 +1,5 @@
-"""Preprocessing (Section 4.1): facing +Z, resampling, continuous Euler angles, spikes."""
+"""Preprocessing (Section 4.1): facing +Z, resampling, continuous Euler angles, spikes,
+half-turn flips."""
 
 from __future__ import annotations
 
@@ -12,13 +13,14 @@ from solver.database import MotionDatabase
 from solver.kinematics import forward_kinematics, local_rotations
 from solver.motion import Motion
 from solver.preprocess import (
+    continue_half_turns,
     continuous_euler,
     face_positive_z,
     remove_rotation_spikes,
     resample,
     unwrap_channels,
 )
-from solver.rotation import euler_to_matrix, heading_angle
+from solver.rotation import euler_to_matrix, heading_angle, matrix_to_euler
 
 
 @pytest.fixture(scope="module")
@@ -115,3 +117,78 @@ def test_remove_rotation_spikes_repairs_single_frame_flips(db: MotionDatabase) -
     assert torch.equal(
         R[untouched], local_rotations(skeleton, spiky.channels_tensor())[untouched, knee]
     )
+
+
+def _flipped(motion: Motion, joint: int, frames: slice, axis: np.ndarray) -> Motion:
+    """``motion`` with ``joint``'s rotation turned half a turn about ``axis`` (its own
+    frame) over ``frames``."""
+    skeleton = motion.skeleton
+    idx = list(skeleton.rotation_channel_indices(joint))
+    order = skeleton.rotation_order(joint)
+    R = local_rotations(skeleton, motion.channels_tensor())[:, joint]
+    u = torch.tensor(axis / np.linalg.norm(axis))
+    H = 2.0 * torch.outer(u, u) - torch.eye(3, dtype=torch.float64)  # pi about u
+    values = np.array(motion.channels, copy=True)
+    values[frames, idx] = matrix_to_euler(R[frames] @ H, order).numpy()
+    return motion.replace(channels=values)
+
+
+def _largest_turn(motion: Motion, joint: int) -> float:
+    R = local_rotations(motion.skeleton, motion.channels_tensor())[:, joint]
+    cosine = 0.5 * (torch.einsum("tij,tij->t", R[:-1], R[1:]) - 1.0)
+    return float(torch.arccos(cosine.clamp(-1.0, 1.0)).max())
+
+
+@pytest.mark.parametrize("comes_back", [False, True])
+def test_continue_half_turns_undoes_a_twist_about_the_bone(
+    db: MotionDatabase, comes_back: bool
+) -> None:
+    motion = db.load("13_11").slice_frames(0, 60)
+    skeleton = motion.skeleton
+    shin = skeleton.index("lShin")
+    bone = skeleton.offsets[skeleton.children(shin)[0]]
+    frames = slice(20, 35) if comes_back else slice(20, None)
+    flipped = _flipped(motion, shin, frames, bone)
+    assert _largest_turn(flipped, shin) > math.radians(170)
+    repaired, flips = continue_half_turns(flipped)
+    assert [(f.joint, f.frame) for f in flips] == [("lShin", 20)] + (
+        [("lShin", 35)] if comes_back else []
+    )
+    R = local_rotations(skeleton, repaired.channels_tensor())
+    R_true = local_rotations(skeleton, motion.channels_tensor())
+    assert float((R - R_true).abs().max()) < 1e-9
+    # The angles are continuous: no channel jumps by the half turn.
+    idx = list(skeleton.rotation_channel_indices(shin))
+    assert np.abs(np.diff(repaired.channels[:, idx], axis=0)).max() < math.radians(10)
+
+
+def test_continue_half_turns_leaves_other_fast_turns_alone(db: MotionDatabase) -> None:
+    motion = db.load("13_11").slice_frames(0, 60)
+    skeleton = motion.skeleton
+    shin = skeleton.index("lShin")
+    bone = skeleton.offsets[skeleton.children(shin)[0]]
+    across = np.cross(bone, [1.0, 0.0, 0.0])  # a half turn no twist of the bone explains
+    turned = _flipped(motion, shin, slice(20, None), across)
+    unchanged, flips = continue_half_turns(turned)
+    assert flips == () and unchanged is turned
+    clean, none = continue_half_turns(motion)
+    assert none == () and clean is motion
+
+
+def test_the_back_flips_left_foot_is_turned_back_at_load(db: MotionDatabase) -> None:
+    """88_01's left foot flips 176 degrees about its bone at frame 75 and stays so."""
+    record = db.get("88_01")
+    assert any(
+        note.startswith("lfoot flipped by 176 deg at frame 75") for note in record.corrections
+    )
+    motion = db.load("88_01")
+    skeleton = motion.skeleton
+    assert _largest_turn(motion, skeleton.index("lfoot")) < math.radians(40)
+    # Both feet land flat: their world rotations differ after the landing as before it.
+    R = forward_kinematics(skeleton, motion.channels_tensor()).rotation
+    left, right = skeleton.index("lfoot"), skeleton.index("rfoot")
+    relative = R[:, right].transpose(-1, -2) @ R[:, left]
+    angle = torch.arccos(((relative.diagonal(dim1=-2, dim2=-1).sum(-1) - 1) / 2).clamp(-1, 1))
+    assert float(angle[[10, 30]].max()) < math.radians(55)
+    assert float(angle[[120, 150, 200]].max()) < math.radians(60)
+    assert all("flipped" not in n for n in db.get("13_11").corrections)
