@@ -147,6 +147,12 @@ class BasisChoice(_Model):
         "spline: a flip's full circle then wraps no angle of the space (needs heading "
         "'separate'; the heading is then the lateral axis', which a flip keeps level)",
     )
+    tumble_axis: Literal["lateral", "forward"] = Field(
+        default="lateral",
+        description="the body axis a separate tumble turns about: 'lateral' head over heels "
+        "(back and front flips; the heading is the lateral axis'), 'forward' sideways (side "
+        "flips and cartwheels; the heading is the forward axis')",
+    )
 
     @model_validator(mode="after")
     def _check(self) -> Self:
@@ -173,8 +179,9 @@ class Controls(_Model):
         default=None,
         ge=-1080,
         le=1080,
-        description="the root's tumble from the start pose to the end pose, degrees "
-        "(positive pitching forward: a back flip is -360); with basis.tumble 'separate'",
+        description="the root's tumble from the start pose to the end pose, degrees, "
+        "about basis.tumble_axis (positive pitching forward: a back flip is -360; about "
+        "the forward axis positive tipping to the right); with basis.tumble 'separate'",
     )
 
 

@@ -280,14 +280,16 @@ def prepare_clip(
 
 
 def root_without_heading(
-    skeleton: Skeleton, channels: FloatArray, tumble: bool = False
+    skeleton: Skeleton, channels: FloatArray, tumble: bool = False, tumble_axis: str = "lateral"
 ) -> tuple[FloatArray, FloatArray, FloatArray]:
     """Channels ``(T, C)`` with the root's heading taken out of its rotation (``Ry(h)
     R_free`` keeps ``R_free``, each frame's Euler triple nearest zero), the headings
     ``h (T,)`` and the tumbles ``p (T,)`` radians in ``(-pi, pi]``. With ``tumble`` the
     root's turn head over heels comes out too (``Ry(h) Rx(p) R_free``,
     :func:`solver.rotation.without_heading_and_tumble`, the heading then that of the
-    lateral axis, which a flip keeps level); without, ``p`` is zero."""
+    lateral axis, which a flip keeps level; about ``tumble_axis`` 'forward' ``Ry(h)
+    Rz(p) R_free``, a side flip's, the heading that of the forward axis); without, ``p``
+    is zero."""
     order = skeleton.rotation_order(0)
     if len(order) != 3:
         raise ValueError(f"the root needs three rotation channels, has {order!r}")
@@ -295,7 +297,7 @@ def root_without_heading(
     values = np.array(channels, dtype=np.float64, copy=True)
     R = euler_to_matrix(torch.from_numpy(values[:, index]), order)
     if tumble:
-        free, heading, pitch = without_heading_and_tumble(R)
+        free, heading, pitch = without_heading_and_tumble(R, tumble_axis)
     else:
         free, heading = without_heading(R)
         pitch = torch.zeros_like(heading)
@@ -304,7 +306,7 @@ def root_without_heading(
 
 
 def without_root_heading(
-    motion: Motion, tumble: bool = False
+    motion: Motion, tumble: bool = False, tumble_axis: str = "lateral"
 ) -> tuple[Motion, FloatArray, FloatArray]:
     """The motion with its root's heading (and with ``tumble`` its tumble) taken out of
     every frame (:func:`root_without_heading`, continuous in time), and the headings
@@ -313,7 +315,7 @@ def without_root_heading(
     degrees can serve a full turn, and a back flip's full circle never wraps an angle
     of the space."""
     skeleton = motion.skeleton
-    values, heading, pitch = root_without_heading(skeleton, motion.channels, tumble)
+    values, heading, pitch = root_without_heading(skeleton, motion.channels, tumble, tumble_axis)
     index = list(skeleton.rotation_channel_indices(0))
     values[:, index] = continuous_euler(values[:, index], skeleton.rotation_order(0))
     return motion.replace(channels=values), np.unwrap(heading), np.unwrap(pitch)
@@ -378,7 +380,8 @@ class Basis:
     at ``fps``, the skeleton signature and convention, the energy threshold that chose d
     (None when d was fixed), separate_heading: the poses were fitted with the root's
     heading taken out (:func:`without_root_heading`), which the motion then carries on
-    its own; separate_tumble: its tumble as well (implies separate_heading).
+    its own; separate_tumble: its tumble as well (implies separate_heading), about
+    tumble_axis ('lateral' or 'forward', :data:`solver.rotation.TUMBLE_AXES`).
     """
 
     mean: FloatArray
@@ -400,6 +403,7 @@ class Basis:
     energy_threshold: float | None = None
     separate_heading: bool = False
     separate_tumble: bool = False
+    tumble_axis: str = "lateral"
 
     def __post_init__(self) -> None:
         n = len(self.channel_names)
@@ -584,6 +588,7 @@ class Basis:
             "excluded_joints": list(self.excluded_joints),
             "separate_heading": self.separate_heading,
             "separate_tumble": self.separate_tumble,
+            "tumble_axis": self.tumble_axis,
         }
 
     def save(self, path: str | os.PathLike[str]) -> None:
@@ -635,6 +640,7 @@ class Basis:
                 energy_threshold=meta["energy_threshold"],
                 separate_heading=bool(meta.get("separate_heading", False)),
                 separate_tumble=bool(meta.get("separate_tumble", False)),
+                tumble_axis=str(meta.get("tumble_axis", "lateral")),
             )
         except (KeyError, TypeError, ValueError, UnicodeDecodeError) as exc:
             raise ValueError(f"{path}: malformed basis file ({exc})") from None
@@ -680,18 +686,22 @@ def fit_basis(
     limbs: Sequence[str] = (),
     separate_heading: bool = False,
     separate_tumble: bool = False,
+    tumble_axis: str = "lateral",
 ) -> Basis:
     """PCA over the poses of prepared clips (Section 4.1): mean, components, eigenvalues,
     and ``d`` by Equation 2 at ``energy`` unless ``dims`` fixes it. ``limbs`` leaves the
     angles of those limbs out (Equation 3); ``exclude_joints`` defaults to the fingers,
     thumbs and eyes; ``separate_heading`` fits the poses with the root's heading taken
-    out (:func:`without_root_heading`), ``separate_tumble`` with its tumble as well."""
+    out (:func:`without_root_heading`), ``separate_tumble`` with its tumble about
+    ``tumble_axis`` as well."""
     check_same_skeleton(clips)
     separate_heading = separate_heading or separate_tumble
     if separate_heading:
         clips = [
             PreparedClip(
-                c.clip_id, c.convention, without_root_heading(c.motion, separate_tumble)[0]
+                c.clip_id,
+                c.convention,
+                without_root_heading(c.motion, separate_tumble, tumble_axis)[0],
             )
             for c in clips
         ]
@@ -733,6 +743,7 @@ def fit_basis(
         energy_threshold=None if dims is not None else energy,
         separate_heading=separate_heading,
         separate_tumble=separate_tumble,
+        tumble_axis=tumble_axis if separate_tumble else "lateral",
     )
 
 
@@ -780,6 +791,7 @@ def build_basis(
     limbs: Sequence[str] = (),
     separate_heading: bool = False,
     separate_tumble: bool = False,
+    tumble_axis: str = "lateral",
 ) -> Basis:
     """:func:`fit_basis` over database clips, loaded and prepared at ``fps``. Clips of
     different conventions are refused before any is loaded."""
@@ -807,4 +819,5 @@ def build_basis(
         limbs=limbs,
         separate_heading=separate_heading,
         separate_tumble=separate_tumble,
+        tumble_axis=tumble_axis,
     )

@@ -27,7 +27,9 @@ job, are the B-spline control points of
 * with ``basis.tumble: separate`` as well, the root's tumble ``p(t)`` (``K``): the
   rotation is ``Ry(h(t)) Rx(p(t)) R_free(t)``, the heading then that of the lateral
   axis (:func:`solver.rotation.without_heading_and_tumble`), so that a back flip's full
-  circle wraps no angle of the space or the splines.
+  circle wraps no angle of the space or the splines; with ``basis.tumble_axis:
+  forward`` ``Ry(h(t)) Rz(p(t)) R_free(t)``, the heading that of the forward axis, for
+  a side flip's.
 
 At the samples where a foot is on the ground its leg's hip, knee and ankle angles are not
 taken from the PCA space but from analytic IK (:mod:`solver.ik`) to the contact target,
@@ -93,6 +95,7 @@ from solver.limits import TorqueLimits, torque_limits
 from solver.motion import Motion
 from solver.pca import Basis, build_basis, root_without_heading
 from solver.rotation import (
+    TUMBLE_AXES,
     axis_rotation,
     euler_alternative,
     euler_to_matrix,
@@ -263,8 +266,8 @@ class Problem:
 
     @property
     def separate_tumble(self) -> bool:
-        """Whether the root's tumble (its turn head over heels about the level lateral
-        axis) is an unknown spline of its own too."""
+        """Whether the root's tumble (its turn about the level lateral axis, or about the
+        forward axis: ``basis.tumble_axis``) is an unknown spline of its own too."""
         return self.basis.separate_tumble
 
     @property
@@ -586,6 +589,7 @@ def choose_basis(db: MotionDatabase, spec: JobSpec) -> Basis:
         dims=choice.dims,
         separate_heading=choice.heading == "separate",
         separate_tumble=choice.tumble == "separate",
+        tumble_axis=choice.tumble_axis,
     )
 
 
@@ -982,15 +986,18 @@ def build_problem(db: MotionDatabase, spec: JobSpec) -> Problem:
         [pose_leg_parameters(skeleton, legs, feet, pose) for pose in (start, end)]  # type: ignore[arg-type]
     )
     key_fields = _key_pose_fields(spec, skeleton, poses, spline)
-    tumble = basis.separate_tumble
+    tumble, axis = basis.separate_tumble, basis.tumble_axis
     headings, tumbles = pose_turns(
-        spec, skeleton, start, end, key_fields["key_poses"][0].numpy(), tumble
+        spec, skeleton, start, end, key_fields["key_poses"][0].numpy(), tumble, axis
     )
     if basis.separate_heading:
-        start = pose_without_heading(skeleton, start, tumble)
-        end = pose_without_heading(skeleton, end, tumble)
+        start = pose_without_heading(skeleton, start, tumble, axis)
+        end = pose_without_heading(skeleton, end, tumble, axis)
         key_fields["key_poses"] = float_tensor(
-            [pose_without_heading(skeleton, k, tumble) for k in key_fields["key_poses"][0].numpy()]
+            [
+                pose_without_heading(skeleton, k, tumble, axis)
+                for k in key_fields["key_poses"][0].numpy()
+            ]
         ).reshape(key_fields["key_poses"].shape)
     start, end = on_basis_branch(basis, start), on_basis_branch(basis, end)
     key_fields["key_poses"] = float_tensor(
@@ -1049,11 +1056,13 @@ def on_basis_branch(basis: Basis, pose: np.ndarray) -> np.ndarray:
     return out
 
 
-def pose_without_heading(skeleton: Skeleton, pose: np.ndarray, tumble: bool = False) -> np.ndarray:
-    """``pose (C,)`` channels with the root's heading (and with ``tumble`` its tumble)
-    taken out of its rotation, as the basis of :func:`solver.pca.without_root_heading`
-    holds poses."""
-    free, _, _ = root_without_heading(skeleton, pose[None], tumble)
+def pose_without_heading(
+    skeleton: Skeleton, pose: np.ndarray, tumble: bool = False, tumble_axis: str = "lateral"
+) -> np.ndarray:
+    """``pose (C,)`` channels with the root's heading (and with ``tumble`` its tumble
+    about ``tumble_axis``) taken out of its rotation, as the basis of
+    :func:`solver.pca.without_root_heading` holds poses."""
+    free, _, _ = root_without_heading(skeleton, pose[None], tumble, tumble_axis)
     out: np.ndarray = free[0]
     return out
 
@@ -1065,6 +1074,7 @@ def pose_turns(
     end: np.ndarray,
     keys: np.ndarray,
     tumble: bool = False,
+    tumble_axis: str = "lateral",
 ) -> tuple[np.ndarray, np.ndarray]:
     """``(2 + P,)`` radians each: the root headings and tumbles of the start, end and key
     poses (``keys (P, C)``; :func:`solver.pca.root_without_heading`), unwrapped along the
@@ -1074,7 +1084,7 @@ def pose_turns(
     time. The tumbles are zero without ``tumble``."""
 
     def turns(pose: np.ndarray) -> tuple[float, float]:
-        _, h, p = root_without_heading(skeleton, pose[None], tumble)
+        _, h, p = root_without_heading(skeleton, pose[None], tumble, tumble_axis)
         return float(h[0]), float(p[0])
 
     total = float(phase_bounds(spec)[-1])
@@ -1227,7 +1237,7 @@ def trajectory(problem: Problem, x: Tensor) -> Trajectory:
     q = q.index_copy(-1, torch.arange(3), M @ u.root)
     if problem.separate_heading:
         tumble = u.tumble @ M.T if problem.separate_tumble else None
-        q = turned_root(problem.skeleton, q, u.heading @ M.T, tumble)
+        q = turned_root(problem.skeleton, q, u.heading @ M.T, tumble, problem.basis.tumble_axis)
     swivel = M @ u.swivel  # (B, S, 2)
     pitch = M @ u.pitch  # (B, S, 2)
     q, violation, excess = _legs_by_ik(problem, q, swivel, pitch)
@@ -1249,29 +1259,35 @@ def trajectory(problem: Problem, x: Tensor) -> Trajectory:
 
 
 def turned_root(
-    skeleton: Skeleton, q: Tensor, heading: Tensor, tumble: Tensor | None = None
+    skeleton: Skeleton,
+    q: Tensor,
+    heading: Tensor,
+    tumble: Tensor | None = None,
+    tumble_axis: str = "lateral",
 ) -> Tensor:
     """Channels ``q (B, S, C)`` whose root rotation ``R_free`` (without heading) is turned
     to ``Ry(heading) R_free``, ``heading (B, S)`` radians, or with ``tumble (B, S)`` to
-    ``Ry(heading) Rx(tumble) R_free``: the root's Euler triple of the product, on the
-    branch nearest ``R_free``'s angles with the heading added to the Y channel and the
-    tumble to the X channel (continuous through any number of turns where Y is the
-    order's first or last axis; with Y in the middle an upright root turning past 90
-    degrees passes the order's gimbal lock and its triple jumps, as the captured clips'
-    do, and a tumbling root's triple jumps as well; the dynamics take the root's rates
-    from its rotation matrices, not these angles)."""
+    ``Ry(heading) Ra(tumble) R_free`` about the ``tumble_axis`` ``a`` (X lateral, Z
+    forward: :data:`solver.rotation.TUMBLE_AXES`): the root's Euler triple of the
+    product, on the branch nearest ``R_free``'s angles with the heading added to the Y
+    channel and the tumble to that axis' channel (continuous through any number of turns
+    where Y is the order's first or last axis; with Y in the middle an upright root
+    turning past 90 degrees passes the order's gimbal lock and its triple jumps, as the
+    captured clips' do, and a tumbling root's triple jumps as well; the dynamics take the
+    root's rates from its rotation matrices, not these angles)."""
     index = list(skeleton.rotation_channel_indices(0))
     order = skeleton.rotation_order(0)
     free = q[..., index]
     turn = axis_rotation("Y", heading)
+    tumbling = TUMBLE_AXES[tumble_axis]
     if tumble is not None:
-        turn = turn @ axis_rotation("X", tumble)
+        turn = turn @ axis_rotation(tumbling, tumble)
     R = turn @ euler_to_matrix(free, order)
     on_y = torch.tensor([1.0 if axis == "Y" else 0.0 for axis in order], dtype=q.dtype)
     reference = free + heading[..., None] * on_y
     if tumble is not None:
-        on_x = torch.tensor([1.0 if axis == "X" else 0.0 for axis in order], dtype=q.dtype)
-        reference = reference + tumble[..., None] * on_x
+        on_axis = torch.tensor([1.0 if a == tumbling else 0.0 for a in order], dtype=q.dtype)
+        reference = reference + tumble[..., None] * on_axis
     reference = reference.detach()
     turned = _nearest_euler(matrix_to_euler(R, order), reference, order)
     return q.index_copy(-1, torch.tensor(index), turned)

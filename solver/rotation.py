@@ -245,17 +245,33 @@ def lateral_heading_angle(R: Tensor) -> Tensor:
     return _half_open(torch.atan2(-lateral[..., 2], lateral[..., 0]))
 
 
-def without_heading_and_tumble(R: Tensor) -> tuple[Tensor, Tensor, Tensor]:
-    """``R (..., 3, 3)`` as ``Ry(h) @ Rx(p) @ R_free``: the heading ``h`` of the lateral
-    axis (:func:`lateral_heading_angle`), then the tumble ``p`` about that level axis,
-    the angle of the local +Y axis of ``Ry(-h) R`` about +X (zero upright, positive
-    pitching forward), both ``(...)`` in ``(-pi, pi]``; returns ``(R_free, h, p)``. A
-    back flip's root turns a full circle in ``p`` while ``R_free`` stays near upright."""
-    h = lateral_heading_angle(R)
+# The tumble's axes: the body's lateral one (+X: back and front flips, head over heels)
+# and its forward one (+Z: side flips and cartwheels).
+TUMBLE_AXES = {"lateral": "X", "forward": "Z"}
+
+
+def without_heading_and_tumble(R: Tensor, axis: str = "lateral") -> tuple[Tensor, Tensor, Tensor]:
+    """``R (..., 3, 3)`` as ``Ry(h) @ Ra(p) @ R_free`` for the tumble ``axis`` ``a``
+    (:data:`TUMBLE_AXES`), ``h`` and ``p`` ``(...)`` in ``(-pi, pi]``; returns ``(R_free,
+    h, p)``. About the lateral axis (+X): the heading ``h`` of that axis
+    (:func:`lateral_heading_angle`), then the tumble ``p`` about it, the angle of the
+    local +Y axis of ``Ry(-h) R`` about +X (zero upright, positive pitching forward). About
+    the forward axis (+Z): the heading of the forward axis (:func:`heading_angle`), then
+    the roll about it (positive tipping the local +Y towards -X, the body's right). A
+    flip's root turns a full circle in ``p`` while ``R_free`` stays near upright."""
+    if axis not in TUMBLE_AXES:
+        raise ValueError(f"tumble axis must be one of {sorted(TUMBLE_AXES)}, got {axis!r}")
+    if axis == "lateral":
+        h = lateral_heading_angle(R)
+        level = axis_rotation("Y", -h) @ R
+        up = level[..., :, 1]
+        p = _half_open(torch.atan2(up[..., 2], up[..., 1]))
+        return axis_rotation("X", -p) @ level, h, p
+    h = heading_angle(R)
     level = axis_rotation("Y", -h) @ R
     up = level[..., :, 1]
-    p = _half_open(torch.atan2(up[..., 2], up[..., 1]))
-    return axis_rotation("X", -p) @ level, h, p
+    p = _half_open(torch.atan2(-up[..., 0], up[..., 1]))
+    return axis_rotation("Z", -p) @ level, h, p
 
 
 def _vee_of_skew_part(M: Tensor) -> Tensor:

@@ -34,7 +34,7 @@ from solver.ground import foot_geometry
 from solver.kinematics import forward_kinematics, local_rotations
 from solver.motion import Motion
 from solver.preprocess import face_positive_z
-from solver.rotation import heading_angle, without_heading_and_tumble
+from solver.rotation import TUMBLE_AXES, heading_angle, without_heading_and_tumble
 
 _PART: dict[FootContact, ContactPart] = {"foot": "whole", "heel": "heel", "toe": "toe"}
 _LIMBS: tuple[Limb, Limb] = ("left_foot", "right_foot")
@@ -151,15 +151,35 @@ def pose_channels(motion: Motion, frame: int) -> list[float]:
     return [round(float(v), 6) for v in values]
 
 
-# Degrees of tumble beyond which a clip is a flip: its root's forward axis sweeps
-# through the vertical, so its heading is read from the lateral axis.
+# Degrees of tumble beyond which a clip is a flip: its root's forward (or, in a side
+# flip, lateral) axis sweeps through the vertical, so its heading is read from the axis
+# it turns about.
 FLIP_TUMBLE_DEG = 180.0
+
+
+def flip_tumble(motion: Motion) -> tuple[str, float, float] | None:
+    """For a flip, the body axis its root tumbles about (:data:`TUMBLE_AXES`: 'lateral'
+    for a back or front flip, 'forward' for a side flip), whichever turns further, with
+    the tumble and that axis' heading change, degrees, unwrapped over the frames; None
+    when neither turns beyond :data:`FLIP_TUMBLE_DEG`."""
+    R = local_rotations(motion.skeleton, motion.channels_tensor())[:, 0]
+    turns = {}
+    for axis in TUMBLE_AXES:
+        heading, tumble = (np.unwrap(a.numpy()) for a in without_heading_and_tumble(R, axis)[1:])
+        turns[axis] = (
+            math.degrees(float(tumble[-1] - tumble[0])),
+            math.degrees(float(heading[-1] - heading[0])),
+        )
+    axis = max(turns, key=lambda a: abs(turns[a][0]))
+    if abs(turns[axis][0]) <= FLIP_TUMBLE_DEG:
+        return None
+    return axis, *turns[axis]
 
 
 def clip_controls(motion: Motion, convention: str, phases: list[Phase]) -> Controls:
     """Peak COM height (when the clip has a flight), horizontal root travel and turn (the
-    root's heading change, unwrapped over the frames); for a flip (a tumble beyond
-    :data:`FLIP_TUMBLE_DEG`), its tumble and the lateral axis' turn."""
+    root's heading change, unwrapped over the frames); for a flip (:func:`flip_tumble`),
+    its tumble and the turn of the axis it tumbles about."""
     body = build_body(motion.skeleton, convention)
     q = motion.channels_tensor()
     zero = torch.zeros_like(q)
@@ -168,19 +188,18 @@ def clip_controls(motion: Motion, convention: str, phases: list[Phase]) -> Contr
     R = local_rotations(motion.skeleton, q)[:, 0]
     # Unwrapped over every frame: a 265 degree jump turn must not read as -95.
     yaw = np.unwrap(heading_angle(R).numpy())
-    lateral_yaw, pitch = (np.unwrap(a.numpy()) for a in without_heading_and_tumble(R)[1:])
-    tumble = math.degrees(float(pitch[-1] - pitch[0]))
-    flip = abs(tumble) > FLIP_TUMBLE_DEG
-    if flip:
-        yaw = lateral_yaw
     turn = math.degrees(float(yaw[-1] - yaw[0]))
+    flip = flip_tumble(motion)
+    tumble = None
+    if flip is not None:
+        _, tumble, turn = flip
     return Controls(
         jump_height_m=round(float(com[:, 1].max()), 4)
         if any(p.is_flight for p in phases)
         else None,
         jump_length_m=round(float(np.linalg.norm(root[-1, [0, 2]] - root[0, [0, 2]])), 4),
         turn_deg=round(turn, 2),
-        tumble_deg=round(tumble, 2) if flip else None,
+        tumble_deg=None if tumble is None else round(tumble, 2),
     )
 
 
@@ -212,8 +231,11 @@ def spec_from_clip(
     sketch = sketch_clip(motion)
     phases = phases_from_sketch(sketch)
     controls = clip_controls(sketch.motion, record.convention, phases)
-    if controls.tumble_deg is not None:  # a flip: its full circle stays out of the space
-        basis = basis.model_copy(update={"heading": "separate", "tumble": "separate"})
+    flip = flip_tumble(sketch.motion)
+    if flip is not None:  # a flip: its full circle stays out of the space
+        basis = basis.model_copy(
+            update={"heading": "separate", "tumble": "separate", "tumble_axis": flip[0]}
+        )
     return JobSpec(
         name=f"from {record.id}",
         character=Character(clip=character_clip),

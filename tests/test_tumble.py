@@ -124,3 +124,81 @@ def test_the_motion_tumbles_by_its_tumble_spline(db: MotionDatabase, back_flip: 
     np.testing.assert_allclose(np.unwrap(tumble.numpy()), spline, atol=0.1)
     assert math.degrees(spline[-1] - spline[0]) == pytest.approx(-354.9, abs=0.5)
     assert_turned_root_meets_its_poses(db, problem, back_flip)
+
+
+SIDE_FLIP = "90_08"  # CMU subject 90's side flip: a full turn about the forward axis
+
+
+@pytest.fixture(scope="module")
+def side_flip(db: MotionDatabase) -> JobSpec:
+    """90_08 sketched, in a space of the flip itself."""
+    made = spec_from_clip(db.load(SIDE_FLIP), db.get(SIDE_FLIP), BasisChoice(clips=[FLIP]), FLIP)
+    basis = made.basis.model_copy(update={"clips": [SIDE_FLIP], "exclude": []})
+    return made.model_copy(update={"basis": basis})
+
+
+def test_a_rotation_is_its_heading_its_roll_and_what_is_left() -> None:
+    R = torch.from_numpy(Rotation.random(300, random_state=12).as_matrix())
+    free, h, p = without_heading_and_tumble(R, "forward")
+    turned = axis_rotation("Y", h) @ axis_rotation("Z", p) @ free
+    torch.testing.assert_close(turned, R, rtol=0, atol=1e-12)
+    g = torch.Generator().manual_seed(3)
+    h0 = (torch.rand(300, generator=g, dtype=torch.float64) * 2 - 1) * math.pi
+    p0 = (torch.rand(300, generator=g, dtype=torch.float64) * 2 - 1) * 0.999 * math.pi
+    free, h, p = without_heading_and_tumble(
+        axis_rotation("Y", h0) @ axis_rotation("Z", p0), "forward"
+    )
+    torch.testing.assert_close(h, h0, rtol=0, atol=1e-12)
+    torch.testing.assert_close(p, p0, rtol=0, atol=1e-12)
+    torch.testing.assert_close(
+        free, torch.eye(3, dtype=R.dtype).expand_as(free), atol=1e-12, rtol=0
+    )
+    with pytest.raises(ValueError, match="tumble axis"):
+        without_heading_and_tumble(R, "vertical")
+
+
+def test_a_side_flip_without_its_roll_wraps_no_angle(db: MotionDatabase) -> None:
+    """90_08 turns a full circle about its forward axis: taken out about the lateral
+    axis its remainder swings through tens of degrees a frame (the lateral axis' heading
+    sweeps 335 degrees); about the forward axis the roll comes back unwrapped through
+    -360 degrees, the forward axis' heading moves by 67 and what is left stays within
+    40 degrees of upright (the take is no pure side flip)."""
+    motion = db.load(SIDE_FLIP)
+    index = list(motion.skeleton.rotation_channel_indices(0))
+    lateral, lateral_heading, _ = without_root_heading(motion, tumble=True)
+    assert math.degrees(np.ptp(lateral_heading)) > 180
+    free, heading, roll = without_root_heading(motion, tumble=True, tumble_axis="forward")
+    assert math.degrees(roll[-1] - roll[0]) == pytest.approx(-360, abs=5)
+    assert math.degrees(np.ptp(heading)) < 90
+    steps = np.degrees(np.abs(np.diff(free.channels[:, index], axis=0))).max()
+    assert steps < 15 < np.degrees(np.abs(np.diff(lateral.channels[:, index], axis=0))).max()
+    R = forward_kinematics(free.skeleton, free.channels_tensor()).rotation[:, 0]
+    upright = torch.rad2deg(torch.arccos(R[:, 1, 1].clamp(-1, 1)))
+    assert float(upright.max()) < 40
+    turned = axis_rotation("Y", torch.from_numpy(heading)) @ axis_rotation(
+        "Z", torch.from_numpy(roll)
+    )
+    original = forward_kinematics(motion.skeleton, motion.channels_tensor()).rotation[:, 0]
+    torch.testing.assert_close(turned @ R, original, rtol=0, atol=1e-9)
+
+
+def test_spec_from_a_side_flip_takes_its_roll_out(side_flip: JobSpec, back_flip: JobSpec) -> None:
+    assert side_flip.basis.tumble == "separate" and side_flip.basis.tumble_axis == "forward"
+    assert side_flip.controls.tumble_deg == pytest.approx(-360, abs=5)
+    assert back_flip.basis.tumble_axis == "lateral"
+
+
+def test_the_side_flip_rolls_by_its_tumble_spline(db: MotionDatabase, side_flip: JobSpec) -> None:
+    """The initial guess of the side flip rolls about the forward axis by the spline at
+    every sample, through the clip's full turn, from the start pose's root rotation to
+    the end pose's."""
+    problem = build_problem(db, side_flip)
+    assert problem.basis.tumble_axis == "forward"
+    x = problem.initial.clone()
+    motion = trajectory(problem, x)
+    R = forward_kinematics(problem.skeleton, motion.q[0]).rotation[:, 0]
+    _, _, roll = without_heading_and_tumble(R, "forward")
+    spline = (split_unknowns(problem, x).tumble @ problem.spline.T)[0].numpy()
+    np.testing.assert_allclose(np.unwrap(roll.numpy()), spline, atol=0.1)
+    assert math.degrees(spline[-1] - spline[0]) == pytest.approx(-360, abs=5)
+    assert_turned_root_meets_its_poses(db, problem, side_flip)
