@@ -10,7 +10,14 @@ spec it rejects is infeasible for any pose, and one it passes may still be:
 - two feet down together are at most as far apart as the legs reach plus the path
   between the hips through the skeleton;
 - the start and end poses fix the root (Section 4.3): each foot down in the first or
-  last phase must be within reach of it.
+  last phase must be within reach of it;
+- across a flight the centre of mass moves over the ground at its lift-off velocity:
+  the feet down before it and after it are at most the legs' reach from the root on
+  either side, the root at most the skeleton's extent from the centre of mass, and the
+  centre of mass at most :data:`HUMAN_TOP_SPEED` x the flight's longest duration from
+  where it was (the one bound here that is a record, not a length);
+- the feet are the only contacts, so the root turns over by more than half a circle
+  (``controls.tumble_deg``) only in the air: a flip needs a flight phase.
 """
 
 from __future__ import annotations
@@ -30,6 +37,11 @@ from solver.skeleton import Skeleton
 MOVE_TOLERANCE_M = 0.01
 TURN_TOLERANCE_DEG = 5.0
 SIDES = ("left_foot", "right_foot")
+# Metres per second: the fastest a human has moved over the ground (12.4 m/s, Usain
+# Bolt's peak in the 2009 Berlin 100 m final), rounded up.
+HUMAN_TOP_SPEED = 12.5
+# Degrees of tumble that need a flight (FLIP_TUMBLE_DEG of the sketches).
+FLIGHT_TUMBLE_DEG = 180.0
 
 
 @dataclass(frozen=True)
@@ -37,7 +49,8 @@ class Conflict:
     """One thing a spec asks that cannot be met.
 
     family: the constraint family it belongs to (``contact``, ``start_pose``,
-    ``end_pose``); phase: the phase index it is found in; message: why, in numbers.
+    ``end_pose``, ``travel``, ``tumble``); phase: the phase index it is found in;
+    message: why, in numbers.
     """
 
     family: str
@@ -51,12 +64,14 @@ class Reach:
 
     leg: per side, hip to a foot's support centre (thigh + shank + ankle to centre);
     root_to_hip: per side, the root's origin to the hip through the skeleton; hips: one
-    hip to the other through the skeleton.
+    hip to the other through the skeleton; extent: the root's origin to the farthest
+    joint or end site through the skeleton (every segment's mass lies within it).
     """
 
     leg: tuple[float, float]
     root_to_hip: tuple[float, float]
     hips: float
+    extent: float
 
 
 def _path_to(skeleton: Skeleton, joint: int, ancestor: int) -> float:
@@ -90,10 +105,16 @@ def skeleton_reach(
     )
     left, right = legs[0].hip, legs[1].hip
     common = next(j for j in _ancestors(skeleton, left) if j in _ancestors(skeleton, right))
+    tips = [_path_to(skeleton, j, 0) for j in range(skeleton.num_joints)]
+    tips += [
+        _path_to(skeleton, e.parent, 0) + float(np.linalg.norm(e.offset))
+        for e in skeleton.end_sites
+    ]
     return Reach(
         leg=(leg[0], leg[1]),
         root_to_hip=(_path_to(skeleton, left, 0), _path_to(skeleton, right, 0)),
         hips=_path_to(skeleton, left, common) + _path_to(skeleton, right, common),
+        extent=max(tips),
     )
 
 
@@ -177,6 +198,62 @@ def pose_conflicts(
     return out
 
 
+def travel_conflicts(spec: JobSpec, reach: Reach) -> list[Conflict]:
+    """Feet down before and after a flight farther apart than the body can carry itself
+    in the flight's longest duration (module doc)."""
+    out = []
+    phases = spec.phases
+    for i in range(1, len(phases) - 1):
+        flight = phases[i]
+        if not flight.is_flight:
+            continue
+        longest = flight.duration if flight.duration is not None else flight.max_duration
+        before, after = _feet_down(phases[i - 1].contacts), _feet_down(phases[i + 1].contacts)
+        for a_side, a in before.items():
+            for b_side, b in after.items():
+                if a.position is None or b.position is None:
+                    continue
+                apart = float(np.linalg.norm(_ground_point(b) - _ground_point(a)))
+                limit = (
+                    reach.root_to_hip[a_side]
+                    + reach.leg[a_side]
+                    + reach.root_to_hip[b_side]
+                    + reach.leg[b_side]
+                    + 2.0 * reach.extent
+                    + HUMAN_TOP_SPEED * longest
+                )
+                if apart > limit:
+                    out.append(
+                        Conflict(
+                            "travel",
+                            i,
+                            f"phase {i}: the {SIDES[a_side]} target before the flight and the "
+                            f"{SIDES[b_side]} target after it are {apart:.2f} m apart, beyond "
+                            f"what a body covers in {longest:g} s of flight ({limit:.2f} m at "
+                            f"most, at {HUMAN_TOP_SPEED:g} m/s)",
+                        )
+                    )
+    return out
+
+
+def tumble_conflicts(spec: JobSpec) -> list[Conflict]:
+    """A tumble of more than half a circle without a flight (module doc)."""
+    tumble = spec.controls.tumble_deg
+    if tumble is None or abs(tumble) <= FLIGHT_TUMBLE_DEG:
+        return []
+    if any(p.is_flight for p in spec.phases):
+        return []
+    return [
+        Conflict(
+            "tumble",
+            0,
+            f"controls.tumble_deg {tumble:g}: turning over by more than "
+            f"{FLIGHT_TUMBLE_DEG:g} degrees needs a flight phase (the feet are the only "
+            "contacts), and the spec has none",
+        )
+    ]
+
+
 def spec_conflicts(
     spec: JobSpec,
     skeleton: Skeleton,
@@ -187,7 +264,12 @@ def spec_conflicts(
 ) -> tuple[Conflict, ...]:
     """Everything of the module doc that the spec violates (empty: none found)."""
     reach = skeleton_reach(skeleton, legs, feet)
-    return (*contact_conflicts(spec, reach), *pose_conflicts(spec, reach, start_root, end_root))
+    return (
+        *contact_conflicts(spec, reach),
+        *pose_conflicts(spec, reach, start_root, end_root),
+        *travel_conflicts(spec, reach),
+        *tumble_conflicts(spec),
+    )
 
 
 def problem_conflicts(problem: Problem) -> tuple[Conflict, ...]:

@@ -11,14 +11,19 @@ import numpy as np
 import pytest
 import torch
 
-from schemas.spec import JobSpec
+from schemas.spec import BasisChoice, JobSpec
 from solver.database import MotionDatabase
-from solver.feasibility import problem_conflicts, skeleton_reach
+from solver.feasibility import (
+    problem_conflicts,
+    skeleton_reach,
+    travel_conflicts,
+    tumble_conflicts,
+)
 from solver.ground import foot_geometry
 from solver.ik import leg_chain
 from solver.kinematics import forward_kinematics
 from solver.problem import build_problem
-from solver.sketch import foot_centres
+from solver.sketch import foot_centres, spec_from_clip
 from solver.synthesis import synthesize
 from tests.specs import sketch_13_11
 
@@ -113,3 +118,63 @@ def test_synthesis_of_a_contradiction_ends_infeasible_without_optimizing(
     assert results[0].stages[-1].max_violation > 0
     assert results[0].motion.num_frames > 1 and torch.isfinite(results[0].unknowns).all()
     assert results[1].conflicts == () and results[1].stages[0].iterations == 3
+
+
+@pytest.mark.parametrize("clip", ["09_01", "09_05", "13_11", "88_01", "90_08"])
+def test_real_runs_jumps_and_flips_travel_within_the_bound(db: MotionDatabase, clip: str) -> None:
+    """Every flight of captured runs, jumps and flips, sketched, passes the travel and
+    tumble tests; the centre of mass does cover at most the top speed's distance."""
+    motion = db.load(clip)
+    record = db.get(clip)
+    made = spec_from_clip(motion, record, BasisChoice(clips=[_other(db, record.id)]), clip)
+    skeleton = motion.skeleton
+    legs = (leg_chain(skeleton, "left"), leg_chain(skeleton, "right"))
+    reach = skeleton_reach(skeleton, legs, foot_geometry(skeleton))
+    assert any(p.is_flight for p in made.phases)
+    assert travel_conflicts(made, reach) == [] and tumble_conflicts(made) == []
+    assert reach.extent > max(reach.leg)
+
+
+def _other(db: MotionDatabase, clip: str) -> str:
+    """A clip of the same convention, for a basis that is not the clip itself."""
+    record = db.get(clip)
+    return next(r.id for r in db.index() if r.id != clip and r.convention == record.convention)
+
+
+def test_stances_no_flight_can_bridge_are_named(db: MotionDatabase, spec: JobSpec) -> None:
+    flight = next(i for i, p in enumerate(spec.phases) if p.is_flight)
+
+    def far(data: dict[str, Any]) -> None:
+        for c in data["phases"][flight + 1]["contacts"]:
+            c["position"] = (c["position"][0], c["position"][1] + 15.0)
+
+    conflicts = problem_conflicts(build_problem(db, _edited(spec, far)))
+    travel = [c for c in conflicts if c.family == "travel"]
+    assert len(travel) == 4 and {c.phase for c in travel} == {flight}
+    assert "beyond what a body covers in" in travel[0].message
+
+    def far_and_long(data: dict[str, Any]) -> None:
+        far(data)
+        data["phases"][flight]["duration"] = 1.2
+
+    # 15 m is out of reach in this 0.4 s flight, not in one of 1.2 s (at most 12.5 m/s).
+    assert travel_conflicts(_edited(spec, far_and_long), _reach(db)) == []
+
+
+def _reach(db: MotionDatabase) -> Any:
+    skeleton = db.load("13_11").skeleton
+    legs = (leg_chain(skeleton, "left"), leg_chain(skeleton, "right"))
+    return skeleton_reach(skeleton, legs, foot_geometry(skeleton))
+
+
+def test_a_flip_without_a_flight_ends_infeasible(db: MotionDatabase) -> None:
+    flip = JobSpec.model_validate_json(
+        (Path(__file__).parent.parent / "examples" / "back_flip_88_01.json").read_text()
+    )
+    take_off = next(p for p in flip.phases if not p.is_flight)
+    grounded = flip.model_copy(update={"phases": [take_off.model_copy(update={"duration": 1.6})]})
+    (result,) = synthesize([grounded], db)
+    (tumble,) = [c for c in result.conflicts if c.family == "tumble"]
+    assert "needs a flight phase" in tumble.message
+    assert [s.status for s in result.stages] == ["infeasible", "infeasible"]
+    assert tumble_conflicts(flip) == []
