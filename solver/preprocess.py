@@ -194,28 +194,26 @@ def _bone_axes(skeleton: Skeleton, joint: int) -> list[FloatArray]:
 
 
 def _untwisted(
-    R: torch.Tensor, axes: list[FloatArray], threshold: float
+    R: torch.Tensor, axes: list[FloatArray], frames: list[int], threshold: float
 ) -> tuple[torch.Tensor, list[tuple[int, float]]]:
-    """Per frame the joint's corrections ``X_t (T, 3, 3)`` (identity or a half turn about
-    one of ``axes``) such that ``R_t X_t`` never turns more than ``threshold`` between
-    frames where a half turn about a bone explains the turn, and the flips found
-    ``(frame, angle)``. R: ``(T, 3, 3)`` the joint's local rotations."""
-    T = R.shape[0]
+    """Per frame the joint's corrections ``X_t (T, 3, 3)``, identity or a half turn about
+    one of ``axes``, and the flips found ``(frame, angle)``. R: ``(T, 3, 3)`` the joint's
+    local rotations; frames: those that turn more than ``threshold`` from the frame
+    before (elsewhere a correction held constant leaves each turn as it was, so only
+    these can need a new one)."""
     identity = torch.eye(3, dtype=R.dtype)
     candidates = [identity, *(_half_turn(a) for a in axes)]
-    X = identity.expand(T, 3, 3).clone()
+    X = identity.expand(R.shape[0], 3, 3).clone()
     flips: list[tuple[int, float]] = []
     current = identity
-    for t in range(1, T):
-        previous = R[t - 1] @ X[t - 1]
-        step = _matrix_angle(previous, R[t] @ current)
-        if step > threshold:
-            turns = [_matrix_angle(previous, R[t] @ c) for c in candidates]
-            best = int(np.argmin(turns))
-            if turns[best] < math.pi - threshold:
-                current = candidates[best]
-                flips.append((t, step))
-        X[t] = current
+    for t in frames:
+        previous = R[t - 1] @ current
+        turns = [_matrix_angle(previous, R[t] @ c) for c in candidates]
+        best = int(np.argmin(turns))
+        if turns[best] < math.pi - threshold:
+            flips.append((t, _matrix_angle(R[t - 1], R[t])))
+            current = candidates[best]
+            X[t:] = current
     return X, flips
 
 
@@ -254,7 +252,8 @@ def continue_half_turns(
     for j in torch.nonzero((turn > threshold).any(0)).flatten().tolist():
         if len(skeleton.rotation_channel_indices(j)) != 3:
             continue
-        X, found = _untwisted(R[:, j], _bone_axes(skeleton, j), threshold)
+        frames = (torch.nonzero(turn[:, j] > threshold).flatten() + 1).tolist()
+        X, found = _untwisted(R[:, j], _bone_axes(skeleton, j), frames, threshold)
         if found:
             flips.extend(Flip(skeleton.names[j], t, angle) for t, angle in found)
             moved = ~torch.isclose(X, torch.eye(3, dtype=X.dtype)).flatten(1).all(-1)
