@@ -32,6 +32,7 @@ from solver.ground import FootGeometry
 from solver.ik import LegChain
 from solver.problem import Problem
 from solver.skeleton import Skeleton
+from solver.sketch import FLIP_TUMBLE_DEG
 
 # A foot that stays down may be re-stated between phases with rounding, not moved.
 MOVE_TOLERANCE_M = 0.01
@@ -40,8 +41,6 @@ SIDES = ("left_foot", "right_foot")
 # Metres per second: the fastest a human has moved over the ground (12.4 m/s, Usain
 # Bolt's peak in the 2009 Berlin 100 m final), rounded up.
 HUMAN_TOP_SPEED = 12.5
-# Degrees of tumble that need a flight (FLIP_TUMBLE_DEG of the sketches).
-FLIGHT_TUMBLE_DEG = 180.0
 
 
 @dataclass(frozen=True)
@@ -239,7 +238,7 @@ def travel_conflicts(spec: JobSpec, reach: Reach) -> list[Conflict]:
 def tumble_conflicts(spec: JobSpec) -> list[Conflict]:
     """A tumble of more than half a circle without a flight (module doc)."""
     tumble = spec.controls.tumble_deg
-    if tumble is None or abs(tumble) <= FLIGHT_TUMBLE_DEG:
+    if tumble is None or abs(tumble) <= FLIP_TUMBLE_DEG:
         return []
     if any(p.is_flight for p in spec.phases):
         return []
@@ -248,7 +247,7 @@ def tumble_conflicts(spec: JobSpec) -> list[Conflict]:
             "tumble",
             0,
             f"controls.tumble_deg {tumble:g}: turning over by more than "
-            f"{FLIGHT_TUMBLE_DEG:g} degrees needs a flight phase (the feet are the only "
+            f"{FLIP_TUMBLE_DEG:g} degrees needs a flight phase (the feet are the only "
             "contacts), and the spec has none",
         )
     ]
