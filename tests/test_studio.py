@@ -73,8 +73,10 @@ def test_a_job_submitted_in_the_studio_solves_and_plays(
     tab.dispatch_event("#spec-json", "change")
     assert tab.input_value("#spec-name") == "quick jump"
     tab.click("#submit")
-    tab.wait_for_function("window.__studio.progressEvents() > 0", timeout=60_000)
-    tab.wait_for_function("window.__studio.duration() > 0", timeout=90_000)
+    # Generous: the worker builds the job's problem first, which took over a minute on a
+    # loaded machine (the studio is tested here, its speed in the benchmarks).
+    tab.wait_for_function("window.__studio.progressEvents() > 0", timeout=240_000)
+    tab.wait_for_function("window.__studio.duration() > 0", timeout=240_000)
     assert tab.evaluate("window.__studio.job().state") == "succeeded"
     before = tab.evaluate("[window.__studio.time(), window.__studio.box()]")
     tab.wait_for_timeout(600)
