@@ -5,8 +5,9 @@ equal the projections of the poses, the root at their positions, the knee swivel
 heel lifts the poses'), contacts (met
 exactly by IK; what IK cannot reach is an inequality), the peak height of the centre of
 mass in flight, the centre of mass's velocity continuous at lift-off and touchdown (its
-position is, by construction). Physics: in flight the root's residual torque about the
-centre of mass vanishes (angular momentum is conserved; second stage only); in stance the
+position is, by construction). Physics: in flight the angular momentum about the centre
+of mass is conserved (second stage only; by construction, :mod:`solver.flight`: the
+flight's rotation must meet the stance's at touchdown with the same angular momentum); in stance the
 ground force of each foot after the Ko-Badler split pushes and stays in the friction cone,
 and the total centre of pressure lies inside the support polygon of the feet down (the
 aggregate-force constraints of Fang and Pollard 2003, which the paper follows; second
@@ -125,22 +126,14 @@ def continuity_constraints(motion: Trajectory) -> tuple[Tensor, list[str]]:
     return gap, ["flight_velocity"] * gap.shape[1]
 
 
-def flight_constraints(
-    problem: Problem, dynamics: InverseDynamicsResult
-) -> tuple[Tensor, list[str]]:
-    """Residual torque about the COM at flight samples, scaled (angular momentum is
-    conserved; the linear momentum is ballistic by construction, :mod:`solver.problem`)."""
-    flight = problem.flight
-    if not bool(flight.any()):
-        return dynamics.root_force[:, :0, 0], []
-    k = dynamics.kinematics
-    com = momentum(problem.body, k).com
-    weight = problem.body.total_mass * G
-    torque = dynamics.root_torque - torch.linalg.cross(
-        com - k.origin[..., 0, :], dynamics.root_force, dim=-1
-    )
-    torque = torque[:, flight] / weight
-    return torque.flatten(1), ["flight_torque"] * 3 * int(flight.sum())
+def spin_constraints(problem: Problem, motion: Trajectory) -> tuple[Tensor, list[str]]:
+    """At each touchdown the flight's rotation, which conserves the lift-off's angular
+    momentum (:mod:`solver.flight`), meets the stance's (radians), and the stance goes
+    on with that angular momentum (body weight x 1 m x 1 s): no impulse there."""
+    if problem.flights and motion.spin_gap.shape[1] != problem.flights:
+        raise ValueError("the flight constraints need the trajectory's conserved flights")
+    names = (["flight_rotation"] * 3 + ["flight_angular_momentum"] * 3) * problem.flights
+    return motion.spin_gap.flatten(1), names
 
 
 def height_constraint(
@@ -349,7 +342,7 @@ def constraints(
         ineq_parts.append(ground_constraints(problem, dynamics, ground))
     if stage == 2:
         assert ground is not None
-        eq_parts.append(flight_constraints(problem, dynamics))
+        eq_parts.append(spin_constraints(problem, motion))
         ineq_parts.append(torque_constraints(problem, dynamics, ground))
     return Constraints(
         eq=torch.cat([v for v, _ in eq_parts], -1),

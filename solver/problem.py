@@ -42,7 +42,11 @@ one through the stance motion's centre of mass at lift-off and at touchdown (whi
 the lift-off velocity), so the motion's position is continuous by construction; its
 velocity is continuous where the constraints say so (the stance centre of mass moves at
 the parabola's velocity at lift-off and touchdown, :mod:`solver.constraints`): a jump
-has no impulse at lift-off.
+has no impulse at lift-off. In the second stage the root's rotation in flight is not its
+splines' either: it keeps the stance's angular momentum at lift-off, integrated from the
+lift-off rotation (:mod:`solver.flight`), and the constraints ask it to meet the stance's
+rotation and angular momentum at touchdown; the first stage, free of the aggregate-force
+constraints as Section 4.3 has it, follows the splines.
 
 The samples divide every phase evenly at about ``sample_fps``, so that lift-off and
 touchdown fall on samples; a sample on a phase boundary is in contact with every foot that
@@ -78,6 +82,7 @@ from solver.check import PoseSource, database_poses, resolve_pose
 from solver.database import MotionDatabase
 from solver.differences import TIME_EPS, difference_weights
 from solver.dynamics import GRAVITY, RelativeMotion, center_of_mass, dynamics_layout
+from solver.flight import conserved_rotations, root_frame_momentum, world_angular_momentum
 from solver.ground import HEEL, PART_CODES, FootGeometry, foot_geometry, foot_pitch
 from solver.ik import (
     LegChain,
@@ -101,9 +106,11 @@ from solver.rotation import (
     euler_to_matrix,
     matrix_to_euler,
     matrix_to_quaternion,
+    matrix_to_rotation_vector,
     quaternion_power,
     quaternion_to_matrix,
     rotation_rates,
+    rotation_vector_to_matrix,
 )
 from solver.selection import select_basis_clips
 from solver.skeleton import Skeleton
@@ -1170,7 +1177,11 @@ class Trajectory:
     knee_excess: ``(B, S, 2)`` radians of IK knee flexion beyond the knee limit in stance
     (negative: within it; 0 where the foot is up); velocity_gap: ``(B, F, 2, 3)`` m/s,
     the stance centre of mass's velocity (one-sided differences over stance samples) less
-    the parabola's, at lift-off and touchdown; pitch: ``(B, S, 2)`` radians of heel lift;
+    the parabola's, at lift-off and touchdown; spin_gap: ``(B, F, 2, 3)`` where the
+    flight's rotation conserves angular momentum, at each touchdown its rotation's
+    difference from the stance's (radians) and the stance's angular momentum less the
+    flight's (BW m s), ``(B, 0, 2, 3)`` where it follows the splines
+    (:func:`_conserved_flight`); pitch: ``(B, S, 2)`` radians of heel lift;
     durations: ``(B, P)`` seconds of the phases; timing: the samples' physical time
     (:mod:`solver.timing`), which the differences above are taken in.
     """
@@ -1183,6 +1194,7 @@ class Trajectory:
     reach_excess: Tensor
     knee_excess: Tensor
     velocity_gap: Tensor
+    spin_gap: Tensor
     pitch: Tensor
     durations: Tensor
     timing: Timing
@@ -1217,8 +1229,10 @@ def _nearest_euler(angles: Tensor, reference: Tensor, order: str) -> Tensor:
     return torch.where(closer, b, a)
 
 
-def trajectory(problem: Problem, x: Tensor) -> Trajectory:
-    """The sampled motion of unknowns ``x (B, N)`` (module doc)."""
+def trajectory(problem: Problem, x: Tensor, conserve_momentum: bool = False) -> Trajectory:
+    """The sampled motion of unknowns ``x (B, N)`` (module doc); with
+    ``conserve_momentum`` the root's rotation in flight conserves the lift-off's angular
+    momentum (:mod:`solver.flight`) instead of following its splines."""
     u = split_unknowns(problem, x)
     M = problem.spline.to(x.dtype)
     A = M @ u.coefficients  # (B, S, d)
@@ -1241,6 +1255,10 @@ def trajectory(problem: Problem, x: Tensor) -> Trajectory:
     swivel = M @ u.swivel  # (B, S, 2)
     pitch = M @ u.pitch  # (B, S, 2)
     q, violation, excess = _legs_by_ik(problem, q, swivel, pitch)
+    relative = relative_motion(problem, q, u.timing)
+    spin_gap = q.new_zeros((x.shape[0], 0, 2, 3))
+    if conserve_momentum and problem.flights:
+        q, relative, spin_gap = _conserved_flight(problem, q, relative, u.timing)
     q, gap = _ballistic_flight(problem, q, u.timing)
     qd, qdd = finite_differences(problem, q, u.timing)
     return Trajectory(
@@ -1248,10 +1266,11 @@ def trajectory(problem: Problem, x: Tensor) -> Trajectory:
         q,
         qd,
         qdd,
-        relative_motion(problem, q, u.timing),
+        relative,
         violation,
         excess,
         gap,
+        spin_gap,
         pitch,
         u.durations,
         u.timing,
@@ -1314,6 +1333,128 @@ def relative_motion(problem: Problem, q: Tensor, timing: Timing) -> RelativeMoti
     R = local_rotations(problem.skeleton, q, joints)  # (B, S, R, 3, 3)
     R_dot, R_ddot = finite_differences(problem, R, timing)
     return RelativeMotion(joints, R, *rotation_rates(R, R_dot, R_ddot))
+
+
+def flight_nodes(problem: Problem, flight: int) -> tuple[list[int], bool]:
+    """The samples of flight ``flight`` from its lift-off to its touchdown, both
+    included, and whether a stance follows it (no: it ends the motion)."""
+    inside = torch.nonzero(problem.flight_phase == flight).flatten().tolist()
+    ends = [int(problem.lift_off[flight]), int(problem.touchdown[flight])]
+    landed = bool((problem.velocity_weights[flight, 1] != 0).any())
+    return sorted(set(inside + ends)), landed
+
+
+def _flight_side_rates(
+    problem: Problem, relative: RelativeMotion, timing: Timing, nodes: list[int]
+) -> Tensor:
+    """``(B, 2, R, 3)`` the joints' relative angular velocities at a flight's lift-off
+    and touchdown samples ``nodes[0]``, ``nodes[-1]`` from one-sided differences over the
+    flight's own samples (the trajectory's are the stances')."""
+    tau = problem.times.numpy()
+    rates = []
+    for ends, at in ((nodes[:3], nodes[0]), (nodes[-3:], nodes[-1])):
+        weights = torch.tensor(
+            difference_weights(tau[ends], tau[at], 1), dtype=relative.rotation.dtype
+        )
+        R = relative.rotation[:, ends]  # (B, 3, R, 3, 3)
+        R_dot = torch.einsum("k,bkrij->brij", weights, R) / timing.rate[:, at, None, None, None]
+        rates.append(rotation_rates(relative.rotation[:, at], R_dot, R_dot)[0])
+    return torch.stack(rates, dim=1)
+
+
+def _smoothstep(times: Tensor) -> Tensor:
+    """``(B, N)`` ``3 s^2 - 2 s^3`` of each time's fraction ``s`` of its row's span."""
+    s = (times - times[:, :1]) / (times[:, -1:] - times[:, :1])
+    return s * s * (3.0 - 2.0 * s)
+
+
+def _conserved_flight(
+    problem: Problem, q: Tensor, relative: RelativeMotion, timing: Timing
+) -> tuple[Tensor, RelativeMotion, Tensor]:
+    """Channels ``q (B, S, C)`` and relative motions whose root rotation in each flight
+    conserves the stance's angular momentum at lift-off (:mod:`solver.flight`), and at
+    each touchdown ``(B, F, 2, 3)`` the rotation vector (radians) from the conserved
+    rotation there to the stance's, and the stance's angular momentum less the flight's
+    (body weight x 1 m x 1 s); zero after a flight that ends the motion (its rotation
+    runs to the end).
+
+    The mismatch is spread over the flight, turning the conserved rotation by its
+    smoothstep fraction (``R(t) exp(w(t) phi)``, ``w`` from 0 at lift-off to 1 at
+    touchdown with zero slope at both), so that the rotation is continuous at touchdown
+    whatever the unknowns, as the parabola makes the position: the flight's residual
+    torque is then a smooth one, as large as the mismatch, which the constraints drive
+    to zero. (Without the spread, the 2 s jump's stage-1 motion, whose flight turns
+    otherwise than its momentum says, jumped in rotation between the last two flight
+    samples: after 50 iterations stage 2 stood at 5.7 times the violation and 2.6 times
+    the objective of the splines' flight at that point, and ended worse.)
+
+    The joints' rates at the lift-off and touchdown samples are the flight's own there
+    (one-sided differences over its samples): the joints' velocities may jump at a
+    regime's boundary, and the root's then jumps so that the momentum does not."""
+    root = relative.joints.index(0)
+    R_root = relative.rotation[:, :, root]  # (B, S, 3, 3)
+    weight_metre_second = problem.body.total_mass * float(-GRAVITY[1])
+    samples, rotations, gaps = [], [], []
+    for f in range(problem.flights):
+        nodes, landed = flight_nodes(problem, f)
+        ends = [nodes[0], nodes[-1]]
+        index = torch.tensor(nodes + ends)
+        flight_side = _flight_side_rates(problem, relative, timing, nodes)
+        omega = relative.omega[:, index]
+        omega = torch.cat(
+            (
+                flight_side[:, :1],
+                omega[:, 1 : len(nodes) - 1],
+                flight_side[:, 1:],
+                omega[:, len(nodes) :],
+            ),
+            1,
+        )
+        at = RelativeMotion(relative.joints, relative.rotation[:, index], omega, omega)
+        inertia, own = root_frame_momentum(problem.body, at)
+        stance = world_angular_momentum(
+            R_root[:, ends], relative.omega[:, ends, root], inertia[:, -2:], own[:, -2:]
+        )  # (B, 2, 3) at lift-off and touchdown
+        n = len(nodes)
+        times = timing.times[:, nodes]
+        R = conserved_rotations(
+            R_root[:, nodes[0]], stance[:, 0], inertia[:, :n], own[:, :n], times
+        )
+        mismatch = matrix_to_rotation_vector(R[:, -1].transpose(-1, -2) @ R_root[:, nodes[-1]])
+        if landed:
+            R = R @ rotation_vector_to_matrix(_smoothstep(times)[..., None] * mismatch[:, None])
+        replaced = slice(1, n - 1 if landed else n)
+        samples.extend(nodes[replaced])
+        rotations.append(R[:, replaced])
+        gap = torch.stack(
+            (
+                mismatch,
+                (stance[:, 1] - stance[:, 0]) / weight_metre_second,
+            ),
+            dim=1,
+        )
+        gaps.append(gap if landed else torch.zeros_like(gap))
+    gap = torch.stack(gaps, dim=1)
+    if not samples:
+        return q, relative, gap
+    where = torch.tensor(samples)
+    conserved = torch.cat(rotations, dim=1)  # (B, len(samples), 3, 3)
+    R_root = R_root.index_copy(1, where, conserved)
+    R_dot, R_ddot = finite_differences(problem, R_root, timing)
+    omega, alpha = rotation_rates(R_root, R_dot, R_ddot)
+    row = torch.tensor([root])
+    relative = RelativeMotion(
+        relative.joints,
+        relative.rotation.index_copy(2, row, R_root[:, :, None]),
+        relative.omega.index_copy(2, row, omega[:, :, None]),
+        relative.alpha.index_copy(2, row, alpha[:, :, None]),
+    )
+    channel = list(problem.skeleton.rotation_channel_indices(0))
+    order = problem.skeleton.rotation_order(0)
+    spline_angles = q[:, where][..., channel]
+    angles = _nearest_euler(matrix_to_euler(conserved, order), spline_angles.detach(), order)
+    channels = q[:, where].index_copy(-1, torch.tensor(channel), angles)
+    return q.index_copy(1, where, channels), relative, gap
 
 
 def _ballistic_flight(problem: Problem, q: Tensor, timing: Timing) -> tuple[Tensor, Tensor]:

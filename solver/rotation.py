@@ -274,6 +274,39 @@ def without_heading_and_tumble(R: Tensor, axis: str = "lateral") -> tuple[Tensor
     return axis_rotation("Z", -p) @ level, h, p
 
 
+def rotation_vector_to_matrix(v: Tensor) -> Tensor:
+    """The rotation by ``|v|`` radians about ``v / |v|`` (the exponential map), ``v
+    (..., 3)`` -> ``(..., 3, 3)``; smooth through ``v = 0``:
+    ``I + sinc(t) [v]x + sinc(t / 2)^2 / 2 [v]x^2`` with ``t = |v|``."""
+    t = torch.sqrt((v * v).sum(-1) + 1e-300)[..., None, None]
+    x, y, z = v.unbind(-1)
+    zero = torch.zeros_like(x)
+    K = torch.stack((zero, -z, y, z, zero, -x, -y, x, zero), dim=-1).reshape((*v.shape[:-1], 3, 3))
+    eye = torch.eye(3, dtype=v.dtype, device=v.device)
+    half = torch.sinc(t / (2 * math.pi))
+    return eye + torch.sinc(t / math.pi) * K + 0.5 * half * half * (K @ K)
+
+
+def rotate_by_vector(a: Tensor, v: Tensor) -> Tensor:
+    """``(..., 3)``: ``v (..., 3)`` turned by the rotation vector ``a (..., 3)``, what
+    ``rotation_vector_to_matrix(a) @ v`` gives, with no matrix."""
+    t = torch.sqrt((a * a).sum(-1, keepdim=True) + 1e-300)
+    half = torch.sinc(t / (2 * math.pi))
+    av: Tensor = torch.linalg.cross(a, v, dim=-1)
+    aav: Tensor = torch.linalg.cross(a, av, dim=-1)
+    return v + torch.sinc(t / math.pi) * av + 0.5 * half * half * aav
+
+
+def matrix_to_rotation_vector(R: Tensor) -> Tensor:
+    """``(..., 3)`` the rotation vector (angle times unit axis, angle in ``[0, pi)``) of
+    ``R (..., 3, 3)``, the inverse of :func:`rotation_vector_to_matrix`; smooth through
+    the identity, not at half turns."""
+    s = _vee_of_skew_part(R)  # sin(angle) axis
+    c = 0.5 * (R[..., 0, 0] + R[..., 1, 1] + R[..., 2, 2] - 1.0)
+    n = torch.sqrt((s * s).sum(-1) + 1e-300)
+    return s * (torch.atan2(n, c) / n)[..., None]
+
+
 def _vee_of_skew_part(M: Tensor) -> Tensor:
     """``(..., 3)`` vector of the skew-symmetric part of ``M (..., 3, 3)``."""
     return 0.5 * torch.stack(

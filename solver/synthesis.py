@@ -131,7 +131,7 @@ class StageEvaluator:
     ) -> tuple[Trajectory, InverseDynamicsResult, ObjectiveTerms, Constraints]:
         fresh = self._point is None or self._point[0] is not x or self._point[1] != x._version
         if fresh or self._value is None:
-            motion = trajectory(self.problem, x)
+            motion = trajectory(self.problem, x, conserve_momentum=self.stage == 2)
             dynamics = evaluate_dynamics(self.problem, motion)
             ground = stance_ground(self.problem, dynamics, motion.pitch)
             terms = objective_terms(self.problem, motion, dynamics, ground)
@@ -177,7 +177,9 @@ def sample_motion(problem: Problem, x: Tensor, fps: float) -> Motion:
     )
     output = with_times(problem, times)
     with torch.no_grad():
-        q = trajectory(output, x[None]).q[0, torch.from_numpy(index[:count])]
+        q = trajectory(output, x[None], conserve_momentum=True).q[
+            0, torch.from_numpy(index[:count])
+        ]
     return Motion(skeleton=problem.skeleton, channels=q.numpy(), frame_time=total / (count - 1))
 
 
@@ -227,7 +229,7 @@ class MotionSeries:
 def motion_series(problem: Problem, x: Tensor) -> MotionSeries:
     """The series of unknowns ``x (N,)`` on the problem's samples (:class:`MotionSeries`)."""
     with torch.no_grad():
-        motion = trajectory(problem, x[None])
+        motion = trajectory(problem, x[None], conserve_momentum=True)
         dynamics = evaluate_dynamics(problem, motion)
         times = motion.timing.times[0]
         k = dynamics.kinematics

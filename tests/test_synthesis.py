@@ -215,13 +215,18 @@ def test_stage_two_adds_to_stage_one_what_the_split_leaves_for_it(
     ground = {"ground_push", "friction_cone", "cop_in_support"}
     assert (ground <= set(first.ineq_families)) == early_ground
     assert not ground & set(first.ineq_families) or early_ground
-    assert {"torque_limit", "flight_torque"}.isdisjoint(first.eq_families + first.ineq_families)
+    spin = {"flight_rotation", "flight_angular_momentum"}
+    assert not ({"torque_limit"} | spin) & set(first.eq_families + first.ineq_families)
     assert ground | {"torque_limit"} <= set(second.ineq_families)
-    assert "flight_torque" in second.eq_families
+    assert all(second.eq_families.count(family) == 3 * problem.flights for family in spin)
     assert second.eq_families[: len(first.eq_families)] == first.eq_families
     assert second.ineq_families[: len(first.ineq_families)] == first.ineq_families
     torch.testing.assert_close(second.eq[:, : first.eq.shape[1]], first.eq)
-    torch.testing.assert_close(second.ineq[:, : first.ineq.shape[1]], first.ineq)
+    # Stage 2's root turns in flight as the momentum says (solver.flight): the rows that
+    # read the flight's poses differ there, the rest are stage 1's.
+    flight_poses = {"ground_clearance", "swing_foot"}
+    same = [i for i, f in enumerate(first.ineq_families) if f not in flight_poses]
+    torch.testing.assert_close(second.ineq[:, same], first.ineq[:, same])
 
 
 def test_evaluator_computes_each_point_once(db: MotionDatabase, spec: JobSpec) -> None:
@@ -323,7 +328,9 @@ def test_series_split_the_stance_wrench_and_leave_flight_to_the_residual(
 
     problem = build_problem(db, spec)
     series = motion_series(problem, problem.initial[0])
-    root_force = evaluate_dynamics(problem, trajectory(problem, problem.initial)).root_force
+    # The series are the solved motion's: in flight the root turns as its momentum says.
+    motion = trajectory(problem, problem.initial, conserve_momentum=True)
+    root_force = evaluate_dynamics(problem, motion).root_force
     stance = problem.down.any(-1).numpy()
     np.testing.assert_allclose(
         series.foot_forces.sum(-2)[stance], root_force[0].detach().numpy()[stance], atol=1e-8
