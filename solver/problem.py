@@ -1393,47 +1393,13 @@ def _conserved_flight(
     regime's boundary, and the root's then jumps so that the momentum does not."""
     root = relative.joints.index(0)
     R_root = relative.rotation[:, :, root]  # (B, S, 3, 3)
-    weight_metre_second = problem.body.total_mass * float(-GRAVITY[1])
-    samples, rotations, gaps = [], [], []
+    samples: list[int] = []
+    rotations, gaps = [], []
     for f in range(problem.flights):
-        nodes, landed = flight_nodes(problem, f)
-        ends = [nodes[0], nodes[-1]]
-        index = torch.tensor(nodes + ends)
-        flight_side = _flight_side_rates(problem, relative, timing, nodes)
-        omega = relative.omega[:, index]
-        omega = torch.cat(
-            (
-                flight_side[:, :1],
-                omega[:, 1 : len(nodes) - 1],
-                flight_side[:, 1:],
-                omega[:, len(nodes) :],
-            ),
-            1,
-        )
-        at = RelativeMotion(relative.joints, relative.rotation[:, index], omega, omega)
-        inertia, own = root_frame_momentum(problem.body, at)
-        stance = world_angular_momentum(
-            R_root[:, ends], relative.omega[:, ends, root], inertia[:, -2:], own[:, -2:]
-        )  # (B, 2, 3) at lift-off and touchdown
-        n = len(nodes)
-        times = timing.times[:, nodes]
-        R = conserved_rotations(
-            R_root[:, nodes[0]], stance[:, 0], inertia[:, :n], own[:, :n], times
-        )
-        mismatch = matrix_to_rotation_vector(R[:, -1].transpose(-1, -2) @ R_root[:, nodes[-1]])
-        if landed:
-            R = R @ rotation_vector_to_matrix(_smoothstep(times)[..., None] * mismatch[:, None])
-        replaced = slice(1, n - 1 if landed else n)
-        samples.extend(nodes[replaced])
-        rotations.append(R[:, replaced])
-        gap = torch.stack(
-            (
-                mismatch,
-                (stance[:, 1] - stance[:, 0]) / weight_metre_second,
-            ),
-            dim=1,
-        )
-        gaps.append(gap if landed else torch.zeros_like(gap))
+        nodes, R, gap = _one_flight(problem, relative, timing, f)
+        samples.extend(nodes)
+        rotations.append(R)
+        gaps.append(gap)
     gap = torch.stack(gaps, dim=1)
     if not samples:
         return q, relative, gap
@@ -1455,6 +1421,37 @@ def _conserved_flight(
     angles = _nearest_euler(matrix_to_euler(conserved, order), spline_angles.detach(), order)
     channels = q[:, where].index_copy(-1, torch.tensor(channel), angles)
     return q.index_copy(1, where, channels), relative, gap
+
+
+def _one_flight(
+    problem: Problem, relative: RelativeMotion, timing: Timing, flight: int
+) -> tuple[list[int], Tensor, Tensor]:
+    """Flight ``flight`` of :func:`_conserved_flight`: the samples whose root rotation it
+    replaces, those rotations ``(B, n, 3, 3)`` and its touchdown rows ``(B, 2, 3)``."""
+    root = relative.joints.index(0)
+    R_root = relative.rotation[:, :, root]  # (B, S, 3, 3)
+    nodes, landed = flight_nodes(problem, flight)
+    n, ends = len(nodes), [nodes[0], nodes[-1]]
+    index = torch.tensor(nodes + ends)
+    flight_side = _flight_side_rates(problem, relative, timing, nodes)
+    omega = relative.omega[:, index]
+    omega = torch.cat(
+        (flight_side[:, :1], omega[:, 1 : n - 1], flight_side[:, 1:], omega[:, n:]), 1
+    )
+    at = RelativeMotion(relative.joints, relative.rotation[:, index], omega, omega)
+    inertia, own = root_frame_momentum(problem.body, at)
+    stance = world_angular_momentum(
+        R_root[:, ends], relative.omega[:, ends, root], inertia[:, -2:], own[:, -2:]
+    )  # (B, 2, 3) at lift-off and touchdown, the stances' rates
+    times = timing.times[:, nodes]
+    R = conserved_rotations(R_root[:, nodes[0]], stance[:, 0], inertia[:, :n], own[:, :n], times)
+    mismatch = matrix_to_rotation_vector(R[:, -1].transpose(-1, -2) @ R_root[:, nodes[-1]])
+    if not landed:  # it ends the motion: nothing to meet, its rotation runs to the end
+        return nodes[1:], R[:, 1:], torch.zeros_like(stance)
+    R = R @ rotation_vector_to_matrix(_smoothstep(times)[..., None] * mismatch[:, None])
+    weight_metre_second = problem.body.total_mass * float(-GRAVITY[1])
+    gap = torch.stack((mismatch, (stance[:, 1] - stance[:, 0]) / weight_metre_second), dim=1)
+    return nodes[1:-1], R[:, 1:-1], gap
 
 
 def _ballistic_flight(problem: Problem, q: Tensor, timing: Timing) -> tuple[Tensor, Tensor]:
