@@ -1438,7 +1438,10 @@ def _one_flight(
     omega = torch.cat(
         (flight_side[:, :1], omega[:, 1 : n - 1], flight_side[:, 1:], omega[:, n:]), 1
     )
-    at = RelativeMotion(relative.joints, relative.rotation[:, index], omega, omega)
+    # Momentum needs no accelerations.
+    at = RelativeMotion(
+        relative.joints, relative.rotation[:, index], omega, torch.zeros_like(omega)
+    )
     inertia, own = root_frame_momentum(problem.body, at)
     stance = world_angular_momentum(
         R_root[:, ends], relative.omega[:, ends, root], inertia[:, -2:], own[:, -2:]
