@@ -41,6 +41,12 @@ class StageModel(_Model):
     worst_families: dict[str, float] = Field(
         description="largest violation of each constraint family"
     )
+    stationarity: float | None = Field(
+        default=None,
+        description="projected gradient of the scaled Lagrangian at the last subproblem's "
+        "end (the optimizer's first-order measure; converged needs it below the spec's "
+        "optimality_tolerance)",
+    )
 
 
 class TerminationModel(_Model):

@@ -328,9 +328,10 @@ def synth_command(
         solved = result.solved_spec.model_dump_json(indent=2, exclude_none=True)
         solved_spec.write_text(solved + "\n", encoding="utf-8")
     for s in result.stages:
+        first_order = "" if s.stationarity is None else f", stationarity {s.stationarity:.3g}"
         typer.echo(
             f"stage {s.stage}: {s.status}, {s.iterations} iterations, objective {s.objective:.5g}, "
-            f"max violation {s.max_violation:.3g}, {s.wall_time:.1f} s"
+            f"max violation {s.max_violation:.3g}{first_order}, {s.wall_time:.1f} s"
         )
     for conflict in result.conflicts:
         typer.echo(f"infeasible: {conflict.message}", err=True)

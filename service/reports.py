@@ -8,6 +8,7 @@ from dataclasses import asdict
 from typing import Any
 
 from solver.body import build_body
+from solver.bvh import format_bvh, parse_bvh
 from solver.check import CheckReport, check_motion
 from solver.database import MotionDatabase
 from solver.synthesis import SynthesisResult
@@ -31,11 +32,20 @@ def synthesis_report(
     result: SynthesisResult, db: MotionDatabase, check: CheckReport | None = None
 ) -> dict[str, Any]:
     """Stages, objective terms, the basis (its clips, chosen by the spec or by ``auto``,
-    and d), body model, validity and time series of one solve."""
+    and d), body model, validity and time series of one solve.
+
+    The validity is that of the BVH as written (its numbers rounded to the file's
+    digits), so that `lowdim check` of the file says the same: where a stance's normal
+    force nearly vanishes, the centre of pressure amplifies even the last digit.
+    """
     spec = result.solved_spec
     record = db.get(spec.character.clip)
     body = build_body(result.motion.skeleton, record.convention, spec.character.mass_kg)
-    check = check if check is not None else check_motion(result.motion, spec, body, db=db)
+    if check is None:
+        written = parse_bvh(
+            format_bvh(result.motion), length_unit=result.motion.skeleton.length_unit
+        )
+        check = check_motion(written, spec, body, db=db)
     return {
         "spec": spec.name,
         "converged": result.converged,

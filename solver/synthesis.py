@@ -11,6 +11,7 @@ divided by typical magnitudes from their curvature at the initial guess
 
 from __future__ import annotations
 
+import math
 import time
 from collections.abc import Callable
 from dataclasses import dataclass, replace
@@ -77,6 +78,8 @@ class StageReport:
     max_violation: float
     wall_time: float
     worst_families: dict[str, float]
+    # The optimizer's first-order measure at its last subproblem's end (None: not run).
+    stationarity: float | None = None
 
 
 @dataclass(frozen=True)
@@ -270,6 +273,11 @@ class JobProgress:
     progress: Progress
 
 
+def _finite_or_none(value: float) -> float | None:
+    """JSON has no infinity: a stage that ended no subproblem has no stationarity."""
+    return value if math.isfinite(value) else None
+
+
 def _status_name(code: object) -> str:
     return str(code.value if hasattr(code, "value") else code)
 
@@ -405,6 +413,7 @@ def solve_batch(
                     max_violation=float(result.max_violation[job]),
                     wall_time=wall,
                     worst_families=worst_families(cons, job),
+                    stationarity=_finite_or_none(float(result.stationarity[job])),
                 )
             )
         if all(stops.cancelled):

@@ -280,7 +280,7 @@ def test_a_short_solve_improves_on_the_initial_guess(db: MotionDatabase, spec: J
 
 
 def test_synth_command_writes_the_best_motion_and_its_report(
-    spec: JobSpec, mocap_dir, tmp_path, monkeypatch: pytest.MonkeyPatch
+    spec: JobSpec, db: MotionDatabase, mocap_dir, tmp_path, monkeypatch: pytest.MonkeyPatch
 ) -> None:
     import json
 
@@ -288,6 +288,8 @@ def test_synth_command_writes_the_best_motion_and_its_report(
 
     from service.cli import app
     from service.config import get_settings
+    from solver.body import build_body
+    from solver.check import check_motion
 
     monkeypatch.setenv("LOWDIM_MOCAP_DIR", str(mocap_dir))
     monkeypatch.setenv("LOWDIM_CACHE_DIR", str(tmp_path / "cache"))
@@ -316,6 +318,12 @@ def test_synth_command_writes_the_best_motion_and_its_report(
     assert summary["basis"] == {"clips": BASIS, "dims": spec.basis.dims or summary["basis"]["dims"]}
     assert summary["basis"]["dims"] >= 1
     assert sum(summary["body"]["segments"].values()) == pytest.approx(quick.character.mass_kg)
+    assert all(s["stationarity"] is None or s["stationarity"] >= 0 for s in summary["stages"])
+    # The report's validity is that of the file written, to the last digit of every metric.
+    record = db.get(quick.character.clip)
+    body = build_body(motion.skeleton, record.convention, quick.character.mass_kg)
+    check = check_motion(motion, quick, body, db=db)
+    assert summary["validity"]["failures"] == list(check.failures)
 
 
 def test_series_split_the_stance_wrench_and_leave_flight_to_the_residual(
