@@ -36,6 +36,7 @@ from solver.ground import (
 from solver.objective import G, StanceGround, actuated_torques, stance_ground
 from solver.obstacles import leg_points, obstacle_boxes, signed_distance
 from solver.problem import (
+    HALF_TURN_FADE,
     Problem,
     Trajectory,
     heel_contact_feet,
@@ -134,6 +135,17 @@ def spin_constraints(problem: Problem, motion: Trajectory) -> tuple[Tensor, list
         raise ValueError("the flight constraints need the trajectory's conserved flights")
     names = (["flight_rotation"] * 3 + ["flight_angular_momentum"] * 3) * problem.flights
     return motion.spin_gap.flatten(1), names
+
+
+def spin_bound_constraints(problem: Problem, motion: Trajectory) -> tuple[Tensor, list[str]]:
+    """Each touchdown's rotation mismatch short of :data:`solver.problem.HALF_TURN_FADE`
+    (``(angle^2 - fade^2) / (2 fade) <= 0``, radians near the bound; smooth where the
+    angle is, unlike the angle itself at zero): beyond it the flight spreads only part
+    of the mismatch (:func:`solver.problem._short_of_half_turn`), and the rotation
+    vector, hence the `flight_rotation` rows, flips at a half turn."""
+    squared = (motion.spin_gap[:, :, 0] ** 2).sum(-1)  # (B, F)
+    bound = (squared - HALF_TURN_FADE**2) / (2.0 * HALF_TURN_FADE)
+    return bound, ["flight_rotation_bound"] * bound.shape[1]
 
 
 def height_constraint(
@@ -344,6 +356,7 @@ def constraints(
         assert ground is not None
         eq_parts.append(spin_constraints(problem, motion))
         ineq_parts.append(torque_constraints(problem, dynamics, ground))
+        ineq_parts.append(spin_bound_constraints(problem, motion))
     return Constraints(
         eq=torch.cat([v for v, _ in eq_parts], -1),
         ineq=torch.cat([v for v, _ in ineq_parts], -1),

@@ -1368,6 +1368,37 @@ def _smoothstep(times: Tensor) -> Tensor:
     return s * s * (3.0 - 2.0 * s)
 
 
+def _short_of_half_turn(mismatch: Tensor) -> Tensor:
+    """The part ``(B, 3)`` of a touchdown mismatch ``(B, 3)`` (rotation vectors) that its
+    flight spreads: all of it up to :data:`HALF_TURN_FADE`, fading to none by a half
+    turn.
+
+    Why: the rotation vector flips from ``pi n`` to ``-pi n`` where the mismatch passes a
+    half turn, and a flight spread by the whole of it jumped there from turning one way
+    to the other: the whole 13_11 jump's stage 2 drove its mismatch to that point, where
+    no line search found a step (its objective, torque limits and ground clearance
+    jumping by about 1 there), and ended `infeasible`. Faded, the spread is continuously
+    differentiable everywhere; past the fade's start the flight lands off the stance's
+    rotation, which the constraints (`flight_rotation`, `flight_rotation_bound`) forbid.
+    """
+    angle = torch.sqrt((mismatch * mismatch).sum(-1) + 1e-300)
+    return mismatch * _fade_near_half_turn(angle)[..., None]
+
+
+# Where the rotations of the flight's spread and the IK's corrections in the air begin to
+# fade before a half turn (radians). At a quarter turn the back flip's stage 2, whose
+# start lands its flight farther off, ended at 1.05e-2 instead of 1.03e-4.
+HALF_TURN_FADE = 0.9 * math.pi
+
+
+def _fade_near_half_turn(angle: Tensor) -> Tensor:
+    """1 up to :data:`HALF_TURN_FADE`, a smoothstep down to 0 at a half turn, of ``angle
+    (...)`` radians in ``[0, pi]``: scaling a rotation by it keeps it continuously
+    differentiable where its axis flips at the half turn."""
+    u = ((angle - HALF_TURN_FADE) / (math.pi - HALF_TURN_FADE)).clamp(0.0, 1.0)
+    return 1.0 - u * u * (3.0 - 2.0 * u)
+
+
 def _conserved_flight(
     problem: Problem, q: Tensor, relative: RelativeMotion, timing: Timing
 ) -> tuple[Tensor, RelativeMotion, Tensor]:
@@ -1381,7 +1412,8 @@ def _conserved_flight(
     The mismatch is spread over the flight, turning the conserved rotation by its
     smoothstep fraction (``R(t) exp(w(t) phi)``, ``w`` from 0 at lift-off to 1 at
     touchdown with zero slope at both), so that the rotation is continuous at touchdown
-    whatever the unknowns, as the parabola makes the position: the flight's residual
+    whatever the unknowns (short of a half turn: :func:`_short_of_half_turn`), as the
+    parabola makes the position: the flight's residual
     torque is then a smooth one, as large as the mismatch, which the constraints drive
     to zero. (Without the spread, the 2 s jump's stage-1 motion, whose flight turns
     otherwise than its momentum says, jumped in rotation between the last two flight
@@ -1451,7 +1483,8 @@ def _one_flight(
     mismatch = matrix_to_rotation_vector(R[:, -1].transpose(-1, -2) @ R_root[:, nodes[-1]])
     if not landed:  # it ends the motion: nothing to meet, its rotation runs to the end
         return nodes[1:], R[:, 1:], torch.zeros_like(stance)
-    R = R @ rotation_vector_to_matrix(_smoothstep(times)[..., None] * mismatch[:, None])
+    spread = _short_of_half_turn(mismatch)
+    R = R @ rotation_vector_to_matrix(_smoothstep(times)[..., None] * spread[:, None])
     weight_metre_second = problem.body.total_mass * float(-GRAVITY[1])
     gap = torch.stack((mismatch, (stance[:, 1] - stance[:, 0]) / weight_metre_second), dim=1)
     return nodes[1:-1], R[:, 1:-1], gap
@@ -1606,8 +1639,27 @@ def _blended_rotations(problem: Problem, sides: list[int], pca: Tensor, ik: Tens
     blended = pca
     for end in range(2):  # the stances before and after
         stance, weight = _faded(problem, sides, correction, end)
-        blended = blended @ quaternion_to_matrix(quaternion_power(stance, weight))
+        blended = blended @ quaternion_to_matrix(
+            quaternion_power(stance, _in_the_air(stance, weight))
+        )
     return blended
+
+
+def _in_the_air(correction: Tensor, weight: Tensor) -> Tensor:
+    """``(B, S, J)`` powers of the corrections ``(B, S, J, 4)`` (unit quaternions): the
+    fade ``weight (S, J)``, and in the air (weights below 1) less of a correction near a
+    half turn, none of a half turn (:func:`_fade_near_half_turn`).
+
+    Why: a fraction of a half turn about ``n`` differs from the same fraction about
+    ``-n``, the same half turn, so where a correction passed it the air's legs jumped:
+    stage 2 of the whole 13_11 jump, with the flight's spread faded as well, stalled
+    there (a thigh's rotation at a flight sample jumping by 1.9 under changes of 1e-8).
+    In stance (weight 1) the correction is whole, whatever its angle.
+    """
+    v = correction[..., 1:]
+    half = torch.atan2(torch.sqrt((v * v).sum(-1) + 1e-300), correction[..., 0].abs())
+    faded = weight * _fade_near_half_turn(2.0 * half)
+    return torch.where(weight >= 1.0, weight, faded)
 
 
 @dataclass(frozen=True)

@@ -94,3 +94,38 @@ def test_the_legs_rotations_do_not_depend_on_the_euler_triple_the_ik_reads(
     assert float((far.q - near.q).abs().max()) > 1.0  # the channels did change branch
     torch.testing.assert_close(far.relative.rotation, near.relative.rotation, rtol=0, atol=1e-12)
     torch.testing.assert_close(far.relative.alpha, near.relative.alpha, rtol=0, atol=1e-6)
+
+
+def test_a_correction_past_a_half_turn_fades_continuously_in_the_air() -> None:
+    """The powers of the IK's corrections in the air (``_in_the_air``): the fade weight
+    itself short of ``HALF_TURN_FADE`` and in stance, whatever the angle; across a half turn
+    (``n`` becomes ``-n``) the faded rotations agree where the plain powers are apart."""
+    from solver.problem import HALF_TURN_FADE, _in_the_air
+    from solver.rotation import (
+        matrix_to_quaternion,
+        quaternion_power,
+        quaternion_to_matrix,
+        rotation_vector_to_matrix,
+    )
+
+    generator = torch.Generator().manual_seed(2)
+    axes = torch.randn(5, 3, generator=generator, dtype=torch.float64)
+    axes = axes / axes.norm(dim=-1, keepdim=True)
+    weights = torch.tensor([0.0, 0.25, 0.5, 0.9, 1.0], dtype=torch.float64)
+
+    def corrections(angle: float) -> torch.Tensor:
+        return matrix_to_quaternion(rotation_vector_to_matrix(angle * axes))
+
+    short = corrections(HALF_TURN_FADE - 1e-3)
+    assert torch.equal(_in_the_air(short, weights), weights)
+    assert torch.equal(_in_the_air(corrections(3.0), weights)[-1:], weights[-1:])
+
+    def turned(angle: float, faded: bool) -> torch.Tensor:
+        q = corrections(angle)
+        power = _in_the_air(q, weights) if faded else weights
+        return quaternion_to_matrix(quaternion_power(q, power))[:-1]  # the air's
+
+    eps = 1e-5
+    gap = (turned(np.pi - eps, True) - turned(np.pi + eps, True)).abs().max()
+    plain = (turned(np.pi - eps, False) - turned(np.pi + eps, False)).abs().max()
+    assert float(gap) < 1e-6 and float(plain) > 0.5

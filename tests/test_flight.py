@@ -229,3 +229,42 @@ def test_the_conserved_flight_is_differentiable_and_batches(jump) -> None:
         both = StageEvaluator(stack, 2).evaluate(moved)[3].eq
         alone = StageEvaluator(problem, 2).evaluate(moved[1:])[3].eq
     torch.testing.assert_close(both[1:], alone, rtol=1e-12, atol=1e-12)
+
+
+def test_the_spread_mismatch_is_whole_short_of_a_half_turn_and_continuous_past_it() -> None:
+    """The part of a touchdown mismatch a flight spreads (``_short_of_half_turn``): the
+    whole rotation vector up to ``HALF_TURN_FADE``; where the rotation vector flips (a half
+    turn about ``n`` is one about ``-n``) the spread rotations on either side agree,
+    where spreading the whole vector turns the flight half a turn apart; and its
+    derivative matches central differences across the fade."""
+    from solver.problem import HALF_TURN_FADE, _short_of_half_turn
+
+    generator = torch.Generator().manual_seed(5)
+    axes = torch.randn(6, 3, generator=generator, dtype=torch.float64)
+    axes = axes / axes.norm(dim=-1, keepdim=True)
+    small = axes * torch.linspace(0.0, HALF_TURN_FADE, 6, dtype=torch.float64)[:, None]
+    assert torch.equal(_short_of_half_turn(small), small)
+
+    eps = 1e-5
+    before = matrix_to_rotation_vector(rotation_vector_to_matrix((np.pi - eps) * axes))
+    after = matrix_to_rotation_vector(rotation_vector_to_matrix((np.pi + eps) * axes))
+    assert torch.allclose(after, -(np.pi - eps) * axes, atol=1e-9)  # the flip
+    fractions = torch.linspace(0.0, 1.0, 11, dtype=torch.float64)[:, None, None]
+
+    def spread(phi: torch.Tensor, faded: bool) -> torch.Tensor:
+        part = _short_of_half_turn(phi) if faded else phi
+        return rotation_vector_to_matrix(fractions * part[None])
+
+    assert float((spread(before, True) - spread(after, True)).abs().max()) < 1e-6
+    assert float((spread(before, False) - spread(after, False)).abs().max()) > 1.0
+
+    angles = torch.linspace(2.5, 3.1, 8, dtype=torch.float64)[:, None]
+    phi = (angles * axes[:1]).requires_grad_(True)
+    direction = torch.randn(phi.shape, generator=generator, dtype=torch.float64)
+    (grad,) = torch.autograd.grad((_short_of_half_turn(phi) * direction).sum(), phi)
+    h = 1e-6
+    with torch.no_grad():
+        plus = (_short_of_half_turn(phi + h * direction) * direction).sum(-1)
+        minus = (_short_of_half_turn(phi - h * direction) * direction).sum(-1)
+    analytic = (grad * direction).sum(-1)
+    assert torch.allclose(analytic, (plus - minus) / (2 * h), rtol=1e-6, atol=1e-7)
