@@ -1387,7 +1387,7 @@ def _short_of_half_turn(mismatch: Tensor) -> Tensor:
 
 # Where the rotations of the flight's spread and the IK's corrections in the air begin to
 # fade before a half turn (radians). At a quarter turn the back flip's stage 2, whose
-# start lands its flight farther off, ended at 1.05e-2 instead of 1.03e-4.
+# start lands its flight farther off, ended at 1.05e-2 instead of 8.3e-4.
 HALF_TURN_FADE = 0.9 * math.pi
 
 
