@@ -24,8 +24,11 @@ The problem (generic, not motion): ``x`` holds a cubic B-spline's 50 control poi
 ``-3 <= x <= 3``. Each problem of a batch draws its own data (seeded per problem, so the
 first ``B`` problems are the same for every ``B``); a random spline is feasible with slack.
 Times are wall-clock on this machine and vary with its load; the ratios are what to
-compare across machines. One torch thread: these tensors are small, and a second thread
-made both the batched and the sequential runs slower here.
+compare across machines. Table 1 times every way of solving (one after another, one
+batch, compacted) with one and with two torch threads and takes each way's faster
+(the tensors of one problem are too small for a second thread, which slows the
+sequential solves, while a batch of 32 gains from it on two cores); table 2 runs on one
+thread.
 """
 
 from __future__ import annotations
@@ -35,7 +38,8 @@ import math
 import os
 import platform
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Iterator
+from contextlib import contextmanager
 from dataclasses import asdict, dataclass, replace
 from pathlib import Path
 
@@ -57,6 +61,7 @@ BATCHES = (1, 4, 16, 32)
 BATCHED_SOLVERS = ("lbfgs", "newton-cg")
 IPOPT_PROBLEMS = 3
 REPEATS = 2
+THREADS = (1, 2)
 TOLERANCE = 1e-6
 BOUND = 3.0
 
@@ -211,6 +216,9 @@ class BatchRow:
     speedup: float
     compacted_s: float
     compacted_speedup: float
+    sequential_threads: int
+    batched_threads: int
+    compacted_threads: int
     compacted_same_as_batched: bool
     batched_evaluations: int
     sequential_evaluations: int
@@ -230,20 +238,56 @@ def bench_options(tolerance: float) -> OptimizerOptions:
     )
 
 
+@contextmanager
+def torch_threads(count: int) -> Iterator[None]:
+    """Run the block with ``count`` intra-op threads, then restore the previous count."""
+    previous = torch.get_num_threads()
+    torch.set_num_threads(count)
+    try:
+        yield
+    finally:
+        torch.set_num_threads(previous)
+
+
+@dataclass(frozen=True)
+class ThreadRun:
+    """One thread count's solves: each single problem's result and best wall time, and
+    the batched and compacted solves of the first ``B`` problems for every ``B``."""
+
+    threads: int
+    singles: list[MinimizeResult]
+    single_s: list[float]
+    batched: dict[int, tuple[MinimizeResult, float]]
+    compacted: dict[int, tuple[MinimizeResult, float]]
+
+
+def thread_run(problems: SplineProblems, settings: OptimizerOptions, threads: int) -> ThreadRun:
+    with torch_threads(threads):
+        singles, single_s = [], []
+        for b in range(max(BATCHES)):
+            result, wall = timed(problems.take(slice(b, b + 1)), settings)
+            singles.append(result)
+            single_s.append(wall)
+        batched = {B: timed(problems.take(slice(0, B)), settings) for B in BATCHES}
+        compacted = {B: timed(problems.take(slice(0, B)), settings, compact=True) for B in BATCHES}
+    return ThreadRun(threads, singles, single_s, batched, compacted)
+
+
 def batching_table(problems: SplineProblems, inner_solver: str) -> list[BatchRow]:
-    """Sequential and batched wall times for the first B problems."""
+    """Sequential and batched wall times for the first B problems, each way with the
+    torch thread count of ``THREADS`` that served it best; the results are compared with
+    the single solves of the same thread count."""
     settings = replace(bench_options(TOLERANCE), inner_solver=inner_solver)
-    singles, seconds = [], []
-    for b in range(max(BATCHES)):
-        result, wall = timed(problems.take(slice(b, b + 1)), settings)
-        singles.append(result)
-        seconds.append(wall)
+    runs = [thread_run(problems, settings, threads) for threads in THREADS]
     rows = []
     for B in BATCHES:
-        batched, wall = timed(problems.take(slice(0, B)), settings)
-        compacted, wall_compacted = timed(problems.take(slice(0, B)), settings, compact=True)
-        sequential = sum(seconds[:B])
-        x_single = torch.cat([r.x for r in singles[:B]])
+        seq_run = min(runs, key=lambda run: sum(run.single_s[:B]))
+        bat_run = min(runs, key=lambda run: run.batched[B][1])
+        com_run = min(runs, key=lambda run: run.compacted[B][1])
+        sequential = sum(seq_run.single_s[:B])
+        wall, wall_compacted = bat_run.batched[B][1], com_run.compacted[B][1]
+        reference = runs[0]
+        batched = reference.batched[B][0]
         rows.append(
             BatchRow(
                 inner_solver=inner_solver,
@@ -253,15 +297,31 @@ def batching_table(problems: SplineProblems, inner_solver: str) -> list[BatchRow
                 speedup=sequential / wall,
                 compacted_s=wall_compacted,
                 compacted_speedup=sequential / wall_compacted,
-                compacted_same_as_batched=bool(torch.equal(compacted.x, batched.x))
-                and compacted.status == batched.status,
+                sequential_threads=seq_run.threads,
+                batched_threads=bat_run.threads,
+                compacted_threads=com_run.threads,
+                compacted_same_as_batched=all(
+                    bool(torch.equal(run.compacted[B][0].x, run.batched[B][0].x))
+                    and run.compacted[B][0].status == run.batched[B][0].status
+                    for run in runs
+                ),
                 batched_evaluations=batched.evaluations,
-                sequential_evaluations=sum(r.evaluations for r in singles[:B]),
+                sequential_evaluations=sum(r.evaluations for r in reference.singles[:B]),
                 iterations_mean=float(batched.iterations.double().mean()),
                 iterations_max=int(batched.iterations.max()),
                 converged=sum(s == "converged" for s in batched.status),
-                max_abs_x_difference_vs_sequential=float((batched.x - x_single).abs().max()),
-                same_statuses=list(batched.status) == [r.status[0] for r in singles[:B]],
+                max_abs_x_difference_vs_sequential=max(
+                    float(
+                        (run.batched[B][0].x - torch.cat([r.x for r in run.singles[:B]]))
+                        .abs()
+                        .max()
+                    )
+                    for run in runs
+                ),
+                same_statuses=all(
+                    list(run.batched[B][0].status) == [r.status[0] for r in run.singles[:B]]
+                    for run in runs
+                ),
             )
         )
     return rows
@@ -463,6 +523,7 @@ def print_tables(batching: list[BatchRow], against: list[IpoptRow]) -> None:
         "speed-up",
         "compacted s",
         "speed-up",
+        "threads",
         "evals",
         "converged",
         "max |dx|",
@@ -477,6 +538,7 @@ def print_tables(batching: list[BatchRow], against: list[IpoptRow]) -> None:
             f"{row.speedup:.1f}x",
             seconds(row.compacted_s),
             f"{row.compacted_speedup:.1f}x" + ("" if row.compacted_same_as_batched else " (!)"),
+            f"{row.sequential_threads}/{row.batched_threads}/{row.compacted_threads}",
             str(row.batched_evaluations),
             f"{row.converged}/{row.B}",
             f"{row.max_abs_x_difference_vs_sequential:.1e}",
@@ -531,7 +593,7 @@ def main() -> None:
         },
         "batched_vs_sequential": [asdict(row) for row in batching],
         "against_ipopt": [asdict(row) for row in against],
-        "torch_threads": torch.get_num_threads(),
+        "torch_threads": {"batched_vs_sequential": list(THREADS), "against_ipopt": 1},
         "machine": platform.machine(),
         "cpus": os.cpu_count(),
         "python": platform.python_version(),
