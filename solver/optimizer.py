@@ -969,9 +969,9 @@ def _begin_iterations(
 
 def _complete_iterations(state: _State, done: Tensor, options: OptimizerOptions) -> _State:
     """Finish the inner iterations whose line search ended (``done: (B,)``): take the step,
-    store the curvature pair, count, and keep the best iterate. A search that met NaN/Inf
-    and found no finite point with sufficient decrease ends the problem with
-    ``numerical_error``."""
+    store the curvature pair, count, and keep the best iterate. A search that found no
+    step is retried along the projected gradient; one that met NaN/Inf there too ends
+    the problem with ``numerical_error``."""
     search = state.search
     moved = done & search.success
     z = torch.where(moved[:, None], search.z_lo, state.z)
@@ -981,7 +981,11 @@ def _complete_iterations(state: _State, done: Tensor, options: OptimizerOptions)
     # earlier penalty): retry along the projected gradient before giving up. Without
     # this, a stage-2 jump failed five subproblems in a row with one iteration each and
     # ended "infeasible" while its violation was still falling.
-    retry = failed & state.memory.has_pairs & ~search.met_nonfinite
+    # The same where the search met NaN or Inf: a long quasi-Newton step can reach where
+    # the functions are undefined while the gradient's direction still descends in
+    # finite territory (a 2 s jump's stage 2 with full-rank BFGS steps, after 2073
+    # iterations); only a steepest-descent search that meets them ends the problem.
+    retry = failed & state.memory.has_pairs
     memory = remember(state.memory, z - state.z, ev.grad - state.evaluation.grad, moved)
     counted = done.long()
     new_state = replace(
@@ -990,7 +994,7 @@ def _complete_iterations(state: _State, done: Tensor, options: OptimizerOptions)
         evaluation=ev,
         memory=forget(memory, retry),
         status=torch.where(
-            failed & search.met_nonfinite, _CODES[Status.NUMERICAL_ERROR], state.status
+            failed & ~retry & search.met_nonfinite, _CODES[Status.NUMERICAL_ERROR], state.status
         ),
         iterations=state.iterations + counted,
         inner_iterations=state.inner_iterations + counted,

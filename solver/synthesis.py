@@ -343,6 +343,24 @@ def unknown_scale(problem: Problem) -> Tensor:
     return (reference / curvature).sqrt().clamp(max=1.0)
 
 
+def quasi_newton_memory(problem: Problem) -> int:
+    """The curvature pairs the optimizer keeps: the spec's ``solver.memory``, or by
+    default one per unknown for L-BFGS (the optimizer's 10 for the Newton solvers).
+
+    The subproblems are stiff (the objective's Gauss-Newton Hessian spans seven orders
+    of magnitude at a 2 s jump's initial guess), and ten pairs model too little of that
+    curvature: the 2 s jump's stage 1 ended its 3000 iterations at a projected gradient
+    of 0.19 with 10 pairs and converged (6.5e-5) after 2869 with 300 (224 unknowns)."""
+    solver = problem.spec.solver
+    if solver.memory is not None:
+        return solver.memory
+    if solver.inner_solver != "lbfgs":
+        # The Newton solvers' preconditioner is formed in compact form, whose
+        # triangular inverse takes m^2 / 2 small steps per Newton step.
+        return OptimizerOptions().memory
+    return int(problem.initial.shape[1])
+
+
 def solve_batch(
     problems: list[Problem],
     callback: Callable[[JobProgress], None] | None = None,
@@ -374,6 +392,7 @@ def solve_batch(
             initial_penalty=INITIAL_PENALTY,
             inner_solver=solver.inner_solver,
             max_cg_iterations=solver.max_cg_iterations,
+            memory=quasi_newton_memory(stack),
             variable_scale=scale,
             should_stop=stops,
         )

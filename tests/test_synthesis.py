@@ -15,6 +15,7 @@ from solver.constraints import CLEARANCE
 from solver.database import MotionDatabase
 from solver.dynamics import GRAVITY, center_of_mass
 from solver.kinematics import forward_kinematics
+from solver.optimizer import OptimizerOptions
 from solver.problem import (
     PROBE_STEP,
     build_problem,
@@ -25,7 +26,7 @@ from solver.problem import (
     trapezoid_weights,
 )
 from solver.rotation import heading_angle
-from solver.synthesis import StageEvaluator, synthesize
+from solver.synthesis import StageEvaluator, quasi_newton_memory, synthesize
 from tests.specs import BASIS, sketch_13_11
 
 
@@ -652,3 +653,17 @@ def test_a_lifted_heel_keeps_the_toe_on_its_target(db: MotionDatabase, spec: Job
             foot.toe - foot.heel
         )
     assert checked > 10
+
+
+def test_quasi_newton_memory_is_one_pair_per_unknown_unless_set(
+    db: MotionDatabase, spec: JobSpec
+) -> None:
+    problem = build_problem(db, spec)
+    unknowns = problem.initial.shape[1]
+    assert quasi_newton_memory(problem) == unknowns
+    newton = spec.model_copy(
+        update={"solver": spec.solver.model_copy(update={"inner_solver": "newton-cg"})}
+    )
+    assert quasi_newton_memory(build_problem(db, newton)) == OptimizerOptions().memory
+    fixed = spec.model_copy(update={"solver": spec.solver.model_copy(update={"memory": 7})})
+    assert quasi_newton_memory(build_problem(db, fixed)) == 7
