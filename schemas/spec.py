@@ -233,9 +233,9 @@ class SolverOptions(_Model):
         ge=1,
         le=5000,
         description="curvature pairs the quasi-Newton steps keep (the Newton solvers' "
-        "preconditioner); default: for L-BFGS as many as the job has unknowns, which "
-        "makes its steps full-rank BFGS (10, the usual memory, left a 2 s jump's stages "
-        "unconverged after 3000 iterations each), for the Newton solvers 10",
+        "preconditioner); default: for L-BFGS as many as the job has unknowns (10, the "
+        "usual memory, left a 2 s jump's stages unconverged after 3000 iterations each), "
+        "for the Newton solvers 10",
     )
     obstacle_clearance_m: float = Field(
         default=0.03,

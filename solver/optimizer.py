@@ -983,7 +983,7 @@ def _complete_iterations(state: _State, done: Tensor, options: OptimizerOptions)
     # ended "infeasible" while its violation was still falling.
     # The same where the search met NaN or Inf: a long quasi-Newton step can reach where
     # the functions are undefined while the gradient's direction still descends in
-    # finite territory (a 2 s jump's stage 2 with full-rank BFGS steps, after 2073
+    # finite territory (a 2 s jump's stage 2 with 300 curvature pairs, after 2073
     # iterations); only a steepest-descent search that meets them ends the problem.
     retry = failed & state.memory.has_pairs
     memory = remember(state.memory, z - state.z, ev.grad - state.evaluation.grad, moved)

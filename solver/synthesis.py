@@ -358,7 +358,7 @@ def quasi_newton_memory(problem: Problem) -> int:
         # The Newton solvers' preconditioner is formed in compact form, whose
         # triangular inverse takes m^2 / 2 small steps per Newton step.
         return OptimizerOptions().memory
-    return int(problem.initial.shape[1])
+    return problem.num_unknowns
 
 
 def solve_batch(
