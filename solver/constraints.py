@@ -222,16 +222,30 @@ TORQUE_MARGIN = 0.9
 def torque_constraints(
     problem: Problem, dynamics: InverseDynamicsResult, ground: StanceGround
 ) -> tuple[Tensor, list[str]]:
-    """``|tau_j|^2 / (m L_j)^2 - 1 <= 0`` at every sample for every limited joint, with
+    """``|tau_j| / (m L_j) - 1 <= 0`` at every sample for every limited joint, with
     the ground's reaction on the feet (the torques of Equation 6), ``m`` the
-    :data:`TORQUE_MARGIN`: ``(B, S L)``."""
+    :data:`TORQUE_MARGIN`: ``(B, S L)`` (:func:`torque_excess`)."""
     limits = problem.torque_limits
     joints = list(dynamics_layout(problem.body).joints)[1:]
     columns = [joints.index(j) for j in limits.joints]
     torque = actuated_torques(problem, dynamics, ground.wrenches)[..., columns, :]
     bound = TORQUE_MARGIN * torch.tensor(limits.limits, dtype=torque.dtype)
-    excess = (torque / bound[:, None]).pow(2).sum(-1) - 1.0  # (B, S, L)
-    return excess.flatten(1), ["torque_limit"] * excess[0].numel()
+    excess = torque_excess(torque, bound).flatten(1)
+    return excess, ["torque_limit"] * excess.shape[1]
+
+
+def torque_excess(torque: Tensor, bound: Tensor) -> Tensor:
+    """``|tau| / bound - 1`` of torques ``(..., L, 3)`` N m against ``bound (L,)`` N m:
+    ``(..., L)``, <= 0 within the limit, growing linearly beyond it.
+
+    Linear, not the squared ratio: the augmented Lagrangian squares a violated row, so a
+    squared ratio grew as the fourth power of the torque: the 2 s jump's stage 2
+    starts from a landing with the ankles at 6.3 times their limit, a row of 39 instead
+    of 5.3. On that stage (from one stage-1 solution, 3000 iterations) the linear rows
+    ended at violation 8.0e-4, objective 324, stationarity 27; the squared ones at
+    1.15e-3, 378, 116. The epsilon keeps the gradient finite at zero torque."""
+    ratio = torque / bound[:, None]
+    return torch.sqrt((ratio * ratio).sum(-1) + 1e-12) - 1.0
 
 
 def clearance_constraints(

@@ -11,7 +11,7 @@ from torch import Tensor
 
 from schemas.spec import JobSpec
 from solver.bvh import format_bvh, parse_bvh
-from solver.constraints import CLEARANCE
+from solver.constraints import CLEARANCE, torque_excess
 from solver.database import MotionDatabase
 from solver.dynamics import GRAVITY, center_of_mass
 from solver.kinematics import forward_kinematics
@@ -228,6 +228,23 @@ def test_stage_two_adds_to_stage_one_what_the_split_leaves_for_it(
     flight_poses = {"ground_clearance", "swing_foot"}
     same = [i for i, f in enumerate(first.ineq_families) if f not in flight_poses]
     torch.testing.assert_close(second.ineq[:, same], first.ineq[:, same])
+
+
+def test_torque_rows_grow_linearly_beyond_the_limit_and_hold_within_it() -> None:
+    generator = torch.Generator().manual_seed(3)
+    torque = 300.0 * torch.randn(5, 7, 4, 3, generator=generator, dtype=torch.float64)
+    bound = torch.tensor([80.0, 120.0, 200.0, 240.0], dtype=torch.float64)
+    rows = torque_excess(torque, bound)
+    size = np.linalg.norm(torque.numpy(), axis=-1)
+    np.testing.assert_allclose(rows.numpy(), size / bound.numpy() - 1.0, rtol=1e-12, atol=1e-9)
+    assert torch.equal(rows <= 0, torch.from_numpy(size <= bound.numpy()))
+    # Linear in the torque's size: twice the torque, twice the row plus one.
+    np.testing.assert_allclose(
+        (torque_excess(2.0 * torque, bound) + 1.0).numpy(), 2.0 * (rows + 1.0).numpy()
+    )
+    at_rest = torch.zeros(1, 1, 4, 3, dtype=torch.float64, requires_grad=True)
+    (gradient,) = torch.autograd.grad(torque_excess(at_rest, bound).sum(), at_rest)
+    assert torch.equal(gradient, torch.zeros_like(gradient))
 
 
 def test_evaluator_computes_each_point_once(db: MotionDatabase, spec: JobSpec) -> None:
