@@ -4,7 +4,7 @@ VENV ?= .venv
 BIN := $(VENV)/bin
 export LOWDIM_MOCAP_DIR ?= $(abspath ../shared/mocap)
 
-.PHONY: venv test lint format bench-io bench-optimizer bench-dynamics bench-synthesis bench-synthesis-ipopt bench-groundtruth bench-turns bench-dimensions bench-batch bench-phases bench-service serve studio clean
+.PHONY: venv test lint format bench-io bench-optimizer bench-dynamics bench-synthesis bench-stage2 bench-synthesis-ipopt bench-groundtruth bench-turns bench-dimensions bench-batch bench-phases bench-service serve studio clean
 
 $(BIN)/lowdim: pyproject.toml
 	test -x $(BIN)/python || $(PYTHON) -m venv $(VENV)
@@ -54,6 +54,10 @@ bench-dynamics: venv
 
 bench-synthesis: venv
 	$(BIN)/python -m bench.synthesis
+
+# Stage 2 alone from a saved stage 1 (STAGE1=file; read when it exists, else solved there).
+bench-stage2: venv
+	$(BIN)/python -m bench.stage2 $(SPEC) --stage1 $(or $(STAGE1),bench/results/stage1.pt)
 
 bench-synthesis-ipopt: venv
 	$(BIN)/python -m bench.ipopt_synthesis

@@ -1,0 +1,129 @@
+"""Stage 2 of a job alone, from a saved stage 1: the stage that does not converge yet.
+
+Run as ``python -m bench.stage2 [SPEC] [--stage1 FILE] [--iterations N] [--inner N]``
+(``make bench-stage2``; SPEC defaults to ``examples/jump_forward_2s.json``). Stage 1 is
+solved as ``lowdim synth`` solves it and saved to ``--stage1`` (its unknowns,
+multipliers, penalty and unknown scales), or read from there when the file exists, so
+that two versions of stage 2 start from one point. Prints and writes
+``bench/results/stage2.json``: per stage status, iterations, objective, largest
+violation, stationarity, wall time, the subproblems' ends and the worst violation of
+every constraint family. One torch thread; times are wall-clock and vary with the
+machine's load, iteration counts and values do not.
+"""
+
+from __future__ import annotations
+
+import argparse
+import time
+from dataclasses import asdict, replace
+from pathlib import Path
+
+import torch
+
+from bench.common import single_thread_database, single_thread_machine, write_results
+from schemas.spec import JobSpec
+from solver.optimizer import MinimizeResult, OptimizerOptions, WarmStart, minimize
+from solver.problem import Problem, build_problem, lower_bounds, stack_problems, upper_bounds
+from solver.synthesis import StageEvaluator, stage_options, unknown_scale, worst_families
+
+DEFAULT_SPEC = Path(__file__).parent.parent / "examples" / "jump_forward_2s.json"
+
+
+def solve_stage(
+    problem: Problem,
+    stage: int,
+    x: torch.Tensor,
+    warm: WarmStart | None,
+    options: OptimizerOptions,
+) -> MinimizeResult:
+    """One stage of ``problem`` (one job) from ``x (1, N)`` as ``solve_batch`` runs it."""
+    evaluator = StageEvaluator(problem, stage)
+    return minimize(
+        evaluator.fun,
+        x,
+        lower=lower_bounds(problem),
+        upper=upper_bounds(problem),
+        eq=evaluator.eq,
+        ineq=evaluator.ineq,
+        options=options,
+        warm_start=warm,
+    )
+
+
+def summary(problem: Problem, stage: int, result: MinimizeResult, wall: float) -> dict[str, object]:
+    """What one stage ended with, as JSON."""
+    with torch.no_grad():
+        cons = StageEvaluator(problem, stage).evaluate(result.x)[3]
+    history = result.history[0] if result.history else ()
+    return {
+        "status": str(result.status[0]),
+        "iterations": int(result.iterations[0]),
+        "objective": float(result.fun[0]),
+        "max_violation": float(result.max_violation[0]),
+        "stationarity": float(result.stationarity[0]),
+        "penalty": float(result.penalty[0]),
+        "wall_s": round(wall, 1),
+        "subproblems": [asdict(h) for h in history],
+        "worst_families": worst_families(cons),
+    }
+
+
+def stage_one(
+    problem: Problem, path: Path, options: OptimizerOptions
+) -> tuple[dict[str, object], torch.Tensor, WarmStart]:
+    """Stage 1's end: read from ``path``, or solved and saved there."""
+    if path.exists():
+        saved = torch.load(path, weights_only=False)
+        return saved["summary"], saved["x"], saved["warm"]
+    started = time.perf_counter()
+    result = solve_stage(problem, 1, problem.initial.clone(), None, options)
+    report = summary(problem, 1, result, time.perf_counter() - started)
+    x, warm = result.x.detach(), result.warm_start()
+    torch.save({"summary": report, "x": x, "warm": warm}, path)
+    return report, x, warm
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("spec", nargs="?", type=Path, default=DEFAULT_SPEC)
+    parser.add_argument("--stage1", type=Path, default=Path("stage1.pt"))
+    parser.add_argument("--iterations", type=int, default=3000, help="stage 2's limit")
+    parser.add_argument("--inner", type=int, default=None, help="iterations per subproblem")
+    args = parser.parse_args()
+    db = single_thread_database()
+    spec = JobSpec.model_validate_json(args.spec.read_text(encoding="utf-8"))
+    problem = stack_problems([build_problem(db, spec)])
+    scale = unknown_scale(problem) if spec.solver.scale_unknowns else None
+    options = replace(stage_options(problem), variable_scale=scale, record_history=True)
+    first, x, warm = stage_one(problem, args.stage1, options)
+    second_options = replace(
+        options,
+        max_iterations=args.iterations,
+        max_inner_iterations=args.inner or options.max_inner_iterations,
+    )
+    started = time.perf_counter()
+    result = solve_stage(problem, 2, x, warm, second_options)
+    second = summary(problem, 2, result, time.perf_counter() - started)
+    for stage, report in ((1, first), (2, second)):
+        print(
+            f"stage {stage}: {report['status']} after {report['iterations']} iterations, "
+            f"{report['wall_s']} s, objective {report['objective']:.6g}, violation "
+            f"{report['max_violation']:.3g}, stationarity {report['stationarity']:.3g}"
+        )
+    write_results(
+        "stage2.json",
+        {
+            "spec": str(args.spec),
+            "machine": single_thread_machine(),
+            "stage1": first,
+            "stage2": second,
+            "options": {
+                "iterations": args.iterations,
+                "inner": second_options.max_inner_iterations,
+            },
+        },
+    )
+
+
+if __name__ == "__main__":
+    main()
