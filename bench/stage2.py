@@ -22,32 +22,17 @@ import torch
 
 from bench.common import single_thread_database, single_thread_machine, write_results
 from schemas.spec import JobSpec
-from solver.optimizer import MinimizeResult, OptimizerOptions, WarmStart, minimize
-from solver.problem import Problem, build_problem, lower_bounds, stack_problems, upper_bounds
-from solver.synthesis import StageEvaluator, stage_options, unknown_scale, worst_families
+from solver.optimizer import MinimizeResult, OptimizerOptions, WarmStart
+from solver.problem import Problem, build_problem, stack_problems
+from solver.synthesis import (
+    StageEvaluator,
+    solve_stage,
+    stage_options,
+    unknown_scale,
+    worst_families,
+)
 
 DEFAULT_SPEC = Path(__file__).parent.parent / "examples" / "jump_forward_2s.json"
-
-
-def solve_stage(
-    problem: Problem,
-    stage: int,
-    x: torch.Tensor,
-    warm: WarmStart | None,
-    options: OptimizerOptions,
-) -> MinimizeResult:
-    """One stage of ``problem`` (one job) from ``x (1, N)`` as ``solve_batch`` runs it."""
-    evaluator = StageEvaluator(problem, stage)
-    return minimize(
-        evaluator.fun,
-        x,
-        lower=lower_bounds(problem),
-        upper=upper_bounds(problem),
-        eq=evaluator.eq,
-        ineq=evaluator.ineq,
-        options=options,
-        warm_start=warm,
-    )
 
 
 def summary(problem: Problem, stage: int, result: MinimizeResult, wall: float) -> dict[str, object]:
@@ -76,7 +61,7 @@ def stage_one(
         saved = torch.load(path, weights_only=False)
         return saved["summary"], saved["x"], saved["warm"]
     started = time.perf_counter()
-    result = solve_stage(problem, 1, problem.initial.clone(), None, options)
+    result = solve_stage(problem, 1, problem.initial.clone(), options)
     report = summary(problem, 1, result, time.perf_counter() - started)
     x, warm = result.x.detach(), result.warm_start()
     torch.save({"summary": report, "x": x, "warm": warm}, path)
@@ -102,7 +87,7 @@ def main() -> None:
         max_inner_iterations=args.inner or options.max_inner_iterations,
     )
     started = time.perf_counter()
-    result = solve_stage(problem, 2, x, warm, second_options)
+    result = solve_stage(problem, 2, x, second_options, warm)
     second = summary(problem, 2, result, time.perf_counter() - started)
     for stage, report in ((1, first), (2, second)):
         print(

@@ -36,6 +36,7 @@ from solver.objective import (
 )
 from solver.optimizer import (
     BatchFunction,
+    MinimizeResult,
     OptimizerOptions,
     Progress,
     Restriction,
@@ -378,6 +379,32 @@ def stage_options(problem: Problem) -> OptimizerOptions:
     )
 
 
+def solve_stage(
+    problem: Problem,
+    stage: int,
+    x: Tensor,
+    options: OptimizerOptions,
+    warm: WarmStart | None = None,
+    callback: Callable[[Progress], None] | None = None,
+    restrict: Restriction | None = None,
+) -> MinimizeResult:
+    """One stage (1 or 2) of ``problem``'s jobs from unknowns ``x (B, N)``: the
+    optimizer on the stage's objective and constraints within the unknowns' bounds."""
+    evaluator = StageEvaluator(problem, stage)
+    return minimize(
+        evaluator.fun,
+        x,
+        lower=lower_bounds(problem),
+        upper=upper_bounds(problem),
+        eq=evaluator.eq,
+        ineq=evaluator.ineq,
+        options=options,
+        callback=callback,
+        warm_start=warm,
+        restrict=restrict,
+    )
+
+
 def solve_batch(
     problems: list[Problem],
     callback: Callable[[JobProgress], None] | None = None,
@@ -403,23 +430,13 @@ def solve_batch(
     for stage in stages:
         options = replace(stage_options(stack), variable_scale=scale, should_stop=stops)
         on_progress = None if callback is None else _progress_callback(callback, stage, stages)
-        evaluator = StageEvaluator(stack, stage)
         started = time.perf_counter()
         # Stage 2 starts from stage 1's multipliers and penalty (its constraints come
         # first in stage 2's): on the 2 s jump, 3000 iterations reached 2.3e-3 so and
         # 2.7e-2 from a cold start. (Before the heel lift, stage 1 ended far from
         # feasible and this warm start diverged.)
-        result = minimize(
-            evaluator.fun,
-            x,
-            lower=lower_bounds(stack),
-            upper=upper_bounds(stack),
-            eq=evaluator.eq,
-            ineq=evaluator.ineq,
-            options=options,
-            callback=on_progress,
-            warm_start=warm,
-            restrict=_restriction(problems, stage),
+        result = solve_stage(
+            stack, stage, x, options, warm, on_progress, _restriction(problems, stage)
         )
         warm = result.warm_start()
         wall = time.perf_counter() - started
