@@ -57,7 +57,7 @@ bench-synthesis: venv
 
 # Stage 2 alone from a saved stage 1 (STAGE1=file; read when it exists, else solved there).
 bench-stage2: venv
-	$(BIN)/python -m bench.stage2 $(SPEC) --stage1 $(or $(STAGE1),bench/results/stage1.pt)
+	$(BIN)/python -m bench.stage2 $(SPEC) $(if $(STAGE1),--stage1 $(STAGE1))
 
 bench-synthesis-ipopt: venv
 	$(BIN)/python -m bench.ipopt_synthesis

@@ -2,9 +2,10 @@
 
 Run as ``python -m bench.stage2 [SPEC] [--stage1 FILE] [--iterations N] [--inner N]``
 (``make bench-stage2``; SPEC defaults to ``examples/jump_forward_2s.json``). Stage 1 is
-solved as ``lowdim synth`` solves it and saved to ``--stage1`` (its unknowns,
-multipliers, penalty and unknown scales), or read from there when the file exists, so
-that two versions of stage 2 start from one point. Prints and writes
+solved as ``lowdim synth`` solves it and saved to ``--stage1`` (default
+``bench/results/stage1.pt``: its unknowns, multipliers and penalties), or read from
+there when the file exists, so that two versions of stage 2 start from one point.
+Prints and writes
 ``bench/results/stage2.json``: per stage status, iterations, objective, largest
 violation, stationarity, wall time, the subproblems' ends and the worst violation of
 every constraint family. One torch thread; times are wall-clock and vary with the
@@ -20,7 +21,7 @@ from pathlib import Path
 
 import torch
 
-from bench.common import single_thread_database, single_thread_machine, write_results
+from bench.common import RESULTS, single_thread_database, single_thread_machine, write_results
 from schemas.spec import JobSpec
 from solver.optimizer import MinimizeResult, OptimizerOptions, WarmStart
 from solver.problem import Problem, build_problem, stack_problems
@@ -71,7 +72,7 @@ def stage_one(
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("spec", nargs="?", type=Path, default=DEFAULT_SPEC)
-    parser.add_argument("--stage1", type=Path, default=Path("stage1.pt"))
+    parser.add_argument("--stage1", type=Path, default=RESULTS / "stage1.pt")
     parser.add_argument("--iterations", type=int, default=3000, help="stage 2's limit")
     parser.add_argument("--inner", type=int, default=None, help="iterations per subproblem")
     args = parser.parse_args()
