@@ -5,10 +5,9 @@ Run as ``python -m bench.stage2 [SPEC] [--stage1 FILE] [--iterations N] [--inner
 solved as ``lowdim synth`` solves it and saved to ``--stage1`` (default
 ``bench/results/stage1.pt``: its unknowns, multipliers and penalties), or read from
 there when the file exists, so that two versions of stage 2 start from one point.
-Prints and writes
-``bench/results/stage2.json``: per stage status, iterations, objective, largest
-violation, stationarity, wall time, the subproblems' ends and the worst violation of
-every constraint family. One torch thread; times are wall-clock and vary with the
+Prints and writes ``bench/results/stage2.json``: per stage status, iterations,
+objective, largest violation, stationarity, wall time, the subproblems' ends and the
+worst violation of every constraint family. One torch thread; times are wall-clock and vary with the
 machine's load, iteration counts and values do not.
 """
 
