@@ -4,7 +4,7 @@ VENV ?= .venv
 BIN := $(VENV)/bin
 export LOWDIM_MOCAP_DIR ?= $(abspath ../shared/mocap)
 
-.PHONY: venv test lint format bench-io bench-optimizer bench-dynamics bench-synthesis bench-stage2 bench-synthesis-ipopt bench-groundtruth bench-turns bench-dimensions bench-batch bench-phases bench-service serve studio clean
+.PHONY: venv test lint format bench-io bench-optimizer bench-dynamics bench-synthesis bench-stage2 bench-synthesis-ipopt bench-groundtruth bench-groundtruth-runs bench-turns bench-dimensions bench-batch bench-phases bench-service serve studio clean
 
 $(BIN)/lowdim: pyproject.toml
 	test -x $(BIN)/python || $(PYTHON) -m venv $(VENV)
@@ -64,6 +64,10 @@ bench-synthesis-ipopt: venv
 
 bench-groundtruth: venv
 	$(BIN)/python -m bench.groundtruth
+
+# The runs, each from the other runs (CLIPS=... for some of them).
+bench-groundtruth-runs: venv
+	$(BIN)/python -m bench.groundtruth --behavior run $(CLIPS)
 
 # The cmu-31 jump turns, each from the other three, the root's heading out of the space.
 bench-turns: venv

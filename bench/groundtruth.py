@@ -1,8 +1,9 @@
-"""Synthesized forward jumps against the real ones, leave-one-out.
+"""Synthesized forward jumps (and runs, walks) against the real ones, leave-one-out.
 
 Run as ``python -m bench.groundtruth [--dims D|full] [--prior W] [--turns [--heading
-separate]] [CLIP ...]`` (``make bench-groundtruth``; ``make bench-dimensions`` runs the
-space comparison, ``make bench-turns`` the jump turns). For
+separate] | --behavior run|walk] [CLIP ...]`` (``make bench-groundtruth``; ``make
+bench-dimensions`` runs the space comparison, ``make bench-turns`` the jump turns,
+``make bench-groundtruth-runs`` the runs). For
 every forward jump of the database's cgspeed-daz convention (or the clips named), sketch
 a spec from the clip (``spec-from-clip``: its poses, contacts, durations and peak COM
 height), synthesize it in a D-dimensional space (default 7) of the *other* jumps of
@@ -43,6 +44,7 @@ from solver.synthesis import synthesize
 RESULTS = Path(__file__).parent / "results"
 CONVENTION, BEHAVIORS = "cgspeed-daz", ("jump_forward", "jump_vertical")
 TURNS_CONVENTION, TURNS = "cmu-31", "jump_turn"
+GAITS = ("run", "walk")
 
 
 def jump_clips(db: MotionDatabase) -> tuple[list[str], list[str]]:
@@ -50,6 +52,11 @@ def jump_clips(db: MotionDatabase) -> tuple[list[str], list[str]]:
     records = [r for r in db.index() if r.convention == CONVENTION and r.behavior in BEHAVIORS]
     forward = [r.id for r in records if r.behavior == "jump_forward"]
     return forward, [r.id for r in records]
+
+
+def gait_clips(db: MotionDatabase, behavior: str) -> list[str]:
+    """The runs or walks (``behavior``) of the cgspeed-daz convention, by id."""
+    return [r.id for r in db.index() if r.convention == CONVENTION and r.behavior == behavior]
 
 
 def turn_clips(db: MotionDatabase) -> list[str]:
@@ -151,16 +158,21 @@ def main() -> None:
     parser.add_argument("--prior", type=float, default=1.0, help="prior weight wP")
     parser.add_argument("--turns", action="store_true", help="the cmu-31 jump turns")
     parser.add_argument("--heading", choices=("in_basis", "separate"), default="in_basis")
+    parser.add_argument("--behavior", choices=GAITS, help="runs or walks instead of jumps")
     args = parser.parse_args()
     seconds = float(os.environ.get("LOWDIM_BENCH_SECONDS", "900"))
     db = single_thread_database()
     forward, jumps = jump_clips(db)
+    kind = f"{CONVENTION} forward jump"
     if args.turns:
         forward = jumps = turn_clips(db)
+        kind = f"{TURNS_CONVENTION} jump turn"
+    elif args.behavior:
+        forward = jumps = gait_clips(db, args.behavior)
+        kind = f"{CONVENTION} {args.behavior}"
     clips = args.clips or forward
     unknown = sorted(set(clips) - set(forward))
     if unknown:
-        kind = f"{TURNS_CONVENTION} jump turn" if args.turns else f"{CONVENTION} forward jump"
         raise SystemExit(f"not a {kind}: {', '.join(unknown)}")
     dims = None if args.dims == "full" else int(args.dims)
     (RESULTS / "groundtruth").mkdir(parents=True, exist_ok=True)

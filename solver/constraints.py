@@ -21,6 +21,7 @@ themselves), lengths are metres.
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 import torch
@@ -39,6 +40,7 @@ from solver.objective import G, StanceGround, actuated_torques, stance_ground
 from solver.obstacles import leg_points, obstacle_boxes, signed_distance
 from solver.problem import (
     HALF_TURN_FADE,
+    MAX_HEEL_LIFT,
     Problem,
     Trajectory,
     heel_contact_feet,
@@ -69,18 +71,36 @@ def _pose_coefficients(problem: Problem, mean: Tensor, pose: Tensor) -> Tensor:
     return (pose[:, index] - mean) @ B_
 
 
+def pose_leg_targets(problem: Problem, dtype: torch.dtype) -> tuple[Tensor, Tensor]:
+    """The start and end poses' knee swivels and heel lifts ``(B', 2, 4)`` (left, right)
+    held within the heel lifts' bounds, and how much each of the four counts there
+    ``(2, 4)``: the share of the legs' IK correction at the first and last sample (1 on
+    a foot down, fading to 0 in the air, :func:`solver.problem.blend_layout`).
+
+    Why: a foot in the air takes its angles from the space, and its IK parameters from
+    the last stance fade out; a run sketched from 09_01 ends with its left foot up and
+    its heel 86 deg above its toe, past the 60 deg bound on the heel lift's control
+    points, and the row asking for it stayed 0.46 rad violated through stage 1."""
+    ends = problem.end_legs.to(dtype).clone()
+    floors = [-math.inf if heel else 0.0 for heel in heel_contact_feet(problem)]
+    for side, floor in enumerate(floors):
+        ends[..., 2 + side] = ends[..., 2 + side].clamp(min=floor, max=MAX_HEEL_LIFT)
+    share = problem.blend_weight.sum(0)[[0, -1]].to(dtype)  # (2 ends, 2 sides)
+    return ends, share.repeat(1, 2)
+
+
 def pose_constraints(problem: Problem, x: Tensor, motion: Trajectory) -> tuple[Tensor, list[str]]:
     u = split_unknowns(problem, x)
     M = problem.spline.to(x.dtype)
     legs = torch.cat((u.swivel, u.pitch), dim=-1)  # (B, K, 4)
-    ends = problem.end_legs.to(x.dtype)
+    ends, share = pose_leg_targets(problem, x.dtype)
     parts = [
         motion.coefficients[:, 0] - _pose_coefficients(problem, u.mean, problem.start),
         motion.coefficients[:, -1] - _pose_coefficients(problem, u.mean, problem.end),
         motion.q[:, 0, :3] - problem.start[:, :3],
         motion.q[:, -1, :3] - problem.end[:, :3],
-        M[0] @ legs - ends[:, 0],
-        M[-1] @ legs - ends[:, 1],
+        share[0] * (M[0] @ legs - ends[:, 0]),
+        share[1] * (M[-1] @ legs - ends[:, 1]),
     ]
     names = (
         ["start_pose"] * problem.d

@@ -9,8 +9,9 @@ from pathlib import Path
 import pytest
 
 from schemas.spec import JobSpec
+from solver.constraints import pose_constraints
 from solver.database import MotionDatabase
-from solver.problem import build_problem
+from solver.problem import build_problem, stack_problems, trajectory
 
 EXAMPLES = sorted((Path(__file__).parent.parent / "examples").glob("*.json"))
 
@@ -31,3 +32,9 @@ def test_example_builds(path: Path, db: MotionDatabase) -> None:
     assert spec.character.clip not in problem.basis.clips
     assert problem.num_unknowns == problem.initial.numel()
     assert problem.flights == sum(phase.is_flight for phase in spec.phases)
+    # The initial guess interpolates the start and end poses: it meets them exactly,
+    # within the unknowns' bounds (a pose beyond a bound would leave its row violated
+    # for good).
+    stacked = stack_problems([problem])
+    rows, _ = pose_constraints(stacked, stacked.initial, trajectory(stacked, stacked.initial))
+    assert float(rows.abs().max()) < 1e-9
