@@ -31,8 +31,11 @@ studio: studio/dist/index.html
 serve: venv studio
 	$(BIN)/lowdim serve --host 127.0.0.1 --port 8000 --data-dir var
 
+# Test files are spread over TEST_WORKERS processes (pytest-xdist), one file per process
+# at a time so that a module's fixtures are built once; one torch thread each.
+TEST_WORKERS ?= 2
 test: venv tests/js/node_modules/three studio
-	$(BIN)/pytest -q
+	OMP_NUM_THREADS=1 $(BIN)/pytest -q -n $(TEST_WORKERS) --dist loadfile
 
 lint: venv
 	$(BIN)/ruff check solver schemas service tests bench
