@@ -4,7 +4,8 @@ Run as ``python -m bench.stage2 [SPEC] [--stage1 FILE] [--iterations N] [--inner
 (``make bench-stage2``; SPEC defaults to ``examples/jump_forward_2s.json``). Stage 1 is
 solved as ``lowdim synth`` solves it and saved to ``--stage1`` (default
 ``bench/results/stage1.pt``: its unknowns, multipliers and penalties), or read from
-there when the file exists, so that two versions of stage 2 start from one point.
+there when the file exists, so that two versions of stage 2 start from one point;
+``--save FILE`` keeps stage 2's end the same way.
 Prints and writes ``bench/results/stage2.json``: per stage status, iterations,
 objective, largest violation, stationarity, wall time, the subproblems' ends and the
 worst violation of every constraint family. One torch thread; times are wall-clock and vary with the
@@ -74,6 +75,7 @@ def main() -> None:
     parser.add_argument("--stage1", type=Path, default=RESULTS / "stage1.pt")
     parser.add_argument("--iterations", type=int, default=3000, help="stage 2's limit")
     parser.add_argument("--inner", type=int, default=None, help="iterations per subproblem")
+    parser.add_argument("--save", type=Path, default=None, help="stage 2's end to this file")
     args = parser.parse_args()
     db = single_thread_database()
     spec = JobSpec.model_validate_json(args.spec.read_text(encoding="utf-8"))
@@ -89,6 +91,10 @@ def main() -> None:
     started = time.perf_counter()
     result = solve_stage(problem, 2, x, second_options, warm)
     second = summary(problem, 2, result, time.perf_counter() - started)
+    if args.save is not None:
+        torch.save(
+            {"summary": second, "x": result.x.detach(), "warm": result.warm_start()}, args.save
+        )
     for stage, report in ((1, first), (2, second)):
         print(
             f"stage {stage}: {report['status']} after {report['iterations']} iterations, "
