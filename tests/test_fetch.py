@@ -14,11 +14,13 @@ import io
 import json
 import stat
 import struct
+import sys
 import threading
 import zipfile
 from collections.abc import Iterator, Sequence
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Any
 
 import pytest
 
@@ -47,6 +49,14 @@ class _Handler(http.server.SimpleHTTPRequestHandler):
         """Keep the test output free of access logs."""
 
 
+class _QuietServer(http.server.ThreadingHTTPServer):
+    def handle_error(self, request: Any, client_address: Any) -> None:
+        """A client hanging up mid-answer (the size-limit tests do) is no server error."""
+        if isinstance(sys.exc_info()[1], ConnectionError):
+            return
+        super().handle_error(request, client_address)
+
+
 @dataclass(frozen=True)
 class Server:
     """A running HTTP server over ``root``."""
@@ -66,7 +76,7 @@ def http_root(tmp_path_factory: pytest.TempPathFactory) -> Iterator[tuple[Path, 
     whole session (starting one per test costs a poll interval at each shutdown)."""
     root = tmp_path_factory.mktemp("srv")
     handler = functools.partial(_Handler, directory=str(root))
-    httpd = http.server.ThreadingHTTPServer(("127.0.0.1", 0), handler)
+    httpd = _QuietServer(("127.0.0.1", 0), handler)
     thread = threading.Thread(target=httpd.serve_forever, kwargs={"poll_interval": 0.05})
     thread.start()
     try:
