@@ -21,7 +21,6 @@ themselves), lengths are metres.
 
 from __future__ import annotations
 
-import math
 from dataclasses import dataclass
 
 import torch
@@ -44,6 +43,7 @@ from solver.problem import (
     Problem,
     Trajectory,
     heel_contact_feet,
+    heel_lift_floors,
     key_pose_rows,
     split_unknowns,
 )
@@ -82,8 +82,7 @@ def pose_leg_targets(problem: Problem, dtype: torch.dtype) -> tuple[Tensor, Tens
     its heel 86 deg above its toe, past the 60 deg bound on the heel lift's control
     points, and the row asking for it stayed 0.46 rad violated through stage 1."""
     ends = problem.end_legs.to(dtype).clone()
-    floors = [-math.inf if heel else 0.0 for heel in heel_contact_feet(problem)]
-    for side, floor in enumerate(floors):
+    for side, floor in enumerate(heel_lift_floors(problem)):
         ends[..., 2 + side] = ends[..., 2 + side].clamp(min=floor, max=MAX_HEEL_LIFT)
     share = problem.blend_weight.sum(0)[[0, -1]].to(dtype)  # (2 ends, 2 sides)
     return ends, share.repeat(1, 2)

@@ -452,6 +452,14 @@ def heel_contact_feet(problem: Problem) -> tuple[bool, bool]:
     return bool(on_heel[0]), bool(on_heel[1])
 
 
+def heel_lift_floors(problem: Problem) -> tuple[float, float]:
+    """The lowest heel lift of each foot's control points (left, right): 0 (the heel never
+    below the toe's level) for a foot without heel contacts, unbounded for one with them
+    (there the sign is a constraint per sample)."""
+    left, right = (-math.inf if heel else 0.0 for heel in heel_contact_feet(problem))
+    return left, right
+
+
 def lower_bounds(problem: Problem) -> Tensor:
     """``(N,)`` lower bounds of the unknowns: the pitch block's control points >= 0 (a
     B-spline lies in the hull of its control points, so the heel never goes below the
@@ -459,7 +467,7 @@ def lower_bounds(problem: Problem) -> Tensor:
     per sample, :func:`solver.constraints.pitch_sign_constraints`), the open phases'
     ``min_duration``, -inf elsewhere."""
     fill: dict[str, float | Tensor] = dict.fromkeys(problem.sizes(), -math.inf)
-    floors = [-math.inf if heel else 0.0 for heel in heel_contact_feet(problem)]
+    floors = heel_lift_floors(problem)
     fill["pitch"] = torch.tensor(floors, dtype=torch.float64).repeat(problem.control_points)
     phases = problem.spec.phases
     return _block_bounds(problem, [phases[i].min_duration for i in problem.open_phases], fill)
