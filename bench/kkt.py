@@ -46,9 +46,10 @@ def objective_gradient(problem: Problem, stage: int, x: Tensor) -> Tensor:
 def constraint_jacobians(
     problem: Problem, stage: int, x: Tensor
 ) -> tuple[Tensor, Tensor, Tensor, Tensor]:
-    """Values ``(m_E,)``, ``(m_I,)`` and Jacobians ``(m_E, N)``, ``(m_I, N)`` at ``x``."""
+    """Values ``(m_E,)``, ``(m_I,)`` and Jacobians ``(m_E, N)``, ``(m_I, N)`` at ``x``
+    of the one-job ``problem``."""
     n = x.shape[1]
-    copies = stack_problems([problem] * n) if problem.initial.shape[0] == 1 else problem
+    copies = stack_problems([problem] * n)
     with fwad.dual_level():
         dual = fwad.make_dual(x.expand(n, n).clone(), torch.eye(n, dtype=x.dtype))
         evaluator = StageEvaluator(copies, stage)

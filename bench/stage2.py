@@ -54,6 +54,12 @@ def summary(problem: Problem, stage: int, result: MinimizeResult, wall: float) -
     }
 
 
+def save_end(path: Path, report: dict[str, object], result: MinimizeResult) -> None:
+    """A stage's end as ``{"summary", "x", "warm"}``: what :func:`stage_one` reads back
+    and ``bench.kkt`` measures."""
+    torch.save({"summary": report, "x": result.x.detach(), "warm": result.warm_start()}, path)
+
+
 def stage_one(
     problem: Problem, path: Path, options: OptimizerOptions
 ) -> tuple[dict[str, object], torch.Tensor, WarmStart]:
@@ -64,9 +70,8 @@ def stage_one(
     started = time.perf_counter()
     result = solve_stage(problem, 1, problem.initial.clone(), options)
     report = summary(problem, 1, result, time.perf_counter() - started)
-    x, warm = result.x.detach(), result.warm_start()
-    torch.save({"summary": report, "x": x, "warm": warm}, path)
-    return report, x, warm
+    save_end(path, report, result)
+    return report, result.x.detach(), result.warm_start()
 
 
 def main() -> None:
@@ -92,9 +97,7 @@ def main() -> None:
     result = solve_stage(problem, 2, x, second_options, warm)
     second = summary(problem, 2, result, time.perf_counter() - started)
     if args.save is not None:
-        torch.save(
-            {"summary": second, "x": result.x.detach(), "warm": result.warm_start()}, args.save
-        )
+        save_end(args.save, second, result)
     for stage, report in ((1, first), (2, second)):
         print(
             f"stage {stage}: {report['status']} after {report['iterations']} iterations, "
