@@ -4,7 +4,7 @@ VENV ?= .venv
 BIN := $(VENV)/bin
 export LOWDIM_MOCAP_DIR ?= $(abspath ../shared/mocap)
 
-.PHONY: venv test lint format bench-io bench-optimizer bench-dynamics bench-synthesis bench-stage2 bench-synthesis-ipopt bench-groundtruth bench-groundtruth-runs bench-turns bench-dimensions bench-batch bench-phases bench-service serve studio clean
+.PHONY: venv test lint format bench-io bench-optimizer bench-dynamics bench-synthesis bench-stage2 bench-sqp bench-synthesis-ipopt bench-groundtruth bench-groundtruth-runs bench-turns bench-dimensions bench-batch bench-phases bench-service serve studio clean
 
 $(BIN)/lowdim: pyproject.toml
 	test -x $(BIN)/python || $(PYTHON) -m venv $(VENV)
@@ -61,6 +61,10 @@ bench-synthesis: venv
 # Stage 2 alone from a saved stage 1 (STAGE1=file; read when it exists, else solved there).
 bench-stage2: venv
 	$(BIN)/python -m bench.stage2 $(SPEC) $(if $(STAGE1),--stage1 $(STAGE1))
+
+# The SQP finish from saved stage ends: make bench-sqp STAGE1=s1.pt END=s2.pt
+bench-sqp: venv
+	$(BIN)/python -m bench.sqp $(STAGE1) $(END) $(SPEC)
 
 bench-synthesis-ipopt: venv
 	$(BIN)/python -m bench.ipopt_synthesis

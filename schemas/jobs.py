@@ -47,6 +47,11 @@ class StageModel(_Model):
         "end (the optimizer's first-order measure; converged needs it below the spec's "
         "optimality_tolerance)",
     )
+    sqp_iterations: int = Field(
+        default=0,
+        description="iterations of the SQP finish after the augmented Lagrangian's "
+        "(each one linearizes every constraint)",
+    )
 
 
 class TerminationModel(_Model):

@@ -267,6 +267,26 @@ class SolverOptions(_Model):
         "curvature at the initial guess, so that none is much stiffer than the median "
         "(solver.synthesis.unknown_scale)",
     )
+    sqp_iterations: int = Field(
+        default=60,
+        ge=0,
+        le=1000,
+        description="iterations of the SQP finish of the last stage where the augmented "
+        "Lagrangian ends at its iteration limit within sqp_start_violation (solver.sqp: "
+        "each one linearizes every constraint, 20-40 s for a 2 s jump; within the job's "
+        "time limit); 0 turns it off",
+    )
+    sqp_start_violation: float = Field(
+        default=0.05,
+        gt=0,
+        description="the largest violation from which the SQP finish starts",
+    )
+    sqp_hessian: Literal["exact", "bfgs"] = Field(
+        default="exact",
+        description="the SQP's quadratic model: the Lagrangian's Hessian by differences "
+        "of its gradient, made positive definite, or damped BFGS updates from the "
+        "objective's Gauss-Newton Hessian",
+    )
 
 
 class JobSpec(_Model):

@@ -329,8 +329,10 @@ def synth_command(
         solved_spec.write_text(solved + "\n", encoding="utf-8")
     for s in result.stages:
         first_order = "" if s.stationarity is None else f", stationarity {s.stationarity:.3g}"
+        finish = f" + {s.sqp_iterations} SQP" if s.sqp_iterations else ""
         typer.echo(
-            f"stage {s.stage}: {s.status}, {s.iterations} iterations, objective {s.objective:.5g}, "
+            f"stage {s.stage}: {s.status}, {s.iterations}{finish} iterations, "
+            f"objective {s.objective:.5g}, "
             f"max violation {s.max_violation:.3g}{first_order}, {s.wall_time:.1f} s"
         )
     for conflict in result.conflicts:

@@ -21,17 +21,15 @@ import torch
 from torch import Tensor
 
 from schemas.spec import JobSpec
-from solver.constraints import Constraints, constraints
+from solver.constraints import Constraints
 from solver.database import MotionDatabase
-from solver.dynamics import InverseDynamicsResult, dynamics_layout, momentum
+from solver.dynamics import dynamics_layout, momentum
 from solver.feasibility import Conflict, problem_conflicts
 from solver.motion import Motion
 from solver.objective import (
-    ObjectiveTerms,
     actuated_torques,
     evaluate_dynamics,
     objective_residuals,
-    objective_terms,
     stance_ground,
 )
 from solver.optimizer import (
@@ -40,12 +38,12 @@ from solver.optimizer import (
     OptimizerOptions,
     Progress,
     Restriction,
+    Status,
     WarmStart,
     minimize,
 )
 from solver.problem import (
     Problem,
-    Trajectory,
     build_problem,
     lower_bounds,
     phase_bounds,
@@ -56,6 +54,8 @@ from solver.problem import (
     upper_bounds,
     with_times,
 )
+from solver.sqp import SQPIterate, SQPOptions, SQPResult, convexified, sl1qp
+from solver.stage import StageEvaluator, StageLinearization
 from solver.timing import nominal_times
 
 # The augmented Lagrangian's first penalty on the (objective-scaled) problem. At the
@@ -79,8 +79,11 @@ class StageReport:
     max_violation: float
     wall_time: float
     worst_families: dict[str, float]
-    # The optimizer's first-order measure at its last subproblem's end (None: not run).
+    # The optimizer's first-order measure at its last subproblem's end (None: not run),
+    # or the SQP finish's at its end.
     stationarity: float | None = None
+    # Iterations of the SQP finish (solver.sqp) after the augmented Lagrangian's.
+    sqp_iterations: int = 0
 
 
 @dataclass(frozen=True)
@@ -113,44 +116,6 @@ class SynthesisResult:
             for p, d in zip(self.spec.phases, self.durations, strict=True)
         ]
         return self.spec.model_copy(update={"phases": phases})
-
-
-class StageEvaluator:
-    """Trajectory, dynamics, objective and constraints of one ``x``, computed once for
-    the optimizer's three callbacks on the same point."""
-
-    def __init__(self, problem: Problem, stage: int) -> None:
-        self.problem = problem
-        self.stage = stage
-        # The point itself, not its id(): a point freed while its graph lives on (``x``
-        # computed from the optimizer's variables) can hand its id to the next point,
-        # which then read the old point's values, with no gradient for the new one.
-        self._point: tuple[Tensor, int] | None = None
-        self._value: (
-            tuple[Trajectory, InverseDynamicsResult, ObjectiveTerms, Constraints] | None
-        ) = None
-
-    def evaluate(
-        self, x: Tensor
-    ) -> tuple[Trajectory, InverseDynamicsResult, ObjectiveTerms, Constraints]:
-        fresh = self._point is None or self._point[0] is not x or self._point[1] != x._version
-        if fresh or self._value is None:
-            motion = trajectory(self.problem, x, conserve_momentum=self.stage == 2)
-            dynamics = evaluate_dynamics(self.problem, motion)
-            ground = stance_ground(self.problem, dynamics, motion.pitch)
-            terms = objective_terms(self.problem, motion, dynamics, ground)
-            cons = constraints(self.problem, x, motion, dynamics, self.stage, ground)
-            self._point, self._value = (x, x._version), (motion, dynamics, terms, cons)
-        return self._value
-
-    def fun(self, x: Tensor) -> Tensor:
-        return self.evaluate(x)[2].total
-
-    def eq(self, x: Tensor) -> Tensor:
-        return self.evaluate(x)[3].eq
-
-    def ineq(self, x: Tensor) -> Tensor:
-        return self.evaluate(x)[3].ineq
 
 
 def worst_families(cons: Constraints, job: int = 0) -> dict[str, float]:
@@ -439,23 +404,40 @@ def solve_batch(
             stack, stage, x, options, warm, on_progress, _restriction(problems, stage)
         )
         warm = result.warm_start()
-        wall = time.perf_counter() - started
         x = result.x.detach().clone()
+        # The finish serves the motion delivered: the last stage's (stage 1 is only
+        # stage 2's start, and its finish would take stage 2's time).
+        finishes = (
+            _finish_stage(problems, stage, result, x, scale, stops, on_progress)
+            if stage == stages[-1]
+            else {}
+        )
+        wall = time.perf_counter() - started
         with torch.no_grad():
-            cons = StageEvaluator(stack, stage).evaluate(x)[3]
+            _, _, terms, cons = StageEvaluator(stack, stage).evaluate(x)
         for job, report in enumerate(reports):
             if report and report[-1].status == "cancelled":
                 continue  # cancelled in stage 1: no stage 2 to report
+            status = stops.status(job, _status_name(result.status[job]))
+            stationarity = _finite_or_none(float(result.stationarity[job]))
+            sqp_iterations = 0
+            if job in finishes:
+                finish, taken = finishes[job]
+                sqp_iterations = finish.iterations
+                if taken:
+                    status = stops.status(job, _status_name(finish.status))
+                    stationarity = finish.stationarity
             report.append(
                 StageReport(
                     stage=stage,
-                    status=stops.status(job, _status_name(result.status[job])),
+                    status=status,
                     iterations=int(result.iterations[job]),
-                    objective=float(result.fun[job]),
-                    max_violation=float(result.max_violation[job]),
+                    objective=float(terms.total[job]),
+                    max_violation=max(worst_families(cons, job).values(), default=0.0),
                     wall_time=wall,
                     worst_families=worst_families(cons, job),
-                    stationarity=_finite_or_none(float(result.stationarity[job])),
+                    stationarity=stationarity,
+                    sqp_iterations=sqp_iterations,
                 )
             )
         if all(stops.cancelled):
@@ -463,6 +445,140 @@ def solve_batch(
     return [
         job_result(problem, x[job], tuple(reports[job])) for job, problem in enumerate(problems)
     ]
+
+
+def _finish_stage(
+    problems: list[Problem],
+    stage: int,
+    result: MinimizeResult,
+    x: Tensor,
+    scale: Tensor | None,
+    stops: _Stops,
+    on_progress: Callable[[Progress], None] | None,
+) -> dict[int, tuple[SQPResult, bool]]:
+    """The SQP finish (:func:`solver.sqp.sl1qp`) of every job the augmented Lagrangian
+    left at its iteration limit within its spec's ``sqp_start_violation`` (not out of
+    time: the finish has the job's deadline too), one job at a time;
+    each job's end replaces its row of ``x (B, N)`` when it is better (feasible before
+    infeasible, then the lower objective). Returns, per job it ran for, its result and
+    whether it was taken."""
+    finishes: dict[int, tuple[SQPResult, bool]] = {}
+    for job, problem in enumerate(problems):
+        solver = problem.spec.solver
+        if (
+            solver.sqp_iterations == 0
+            or result.status[job] is not Status.MAX_ITERATIONS
+            or float(result.max_violation[job]) > solver.sqp_start_violation
+            or bool(stops()[job])
+        ):
+            continue
+        job_scale = torch.ones_like(x[job]) if scale is None else scale[job % scale.shape[0]]
+        finish = finish_stage(
+            problem,
+            stage,
+            x[job],
+            job_scale,
+            float(result.objective_scale[job]),
+            (result.multipliers_eq[job], result.multipliers_ineq[job]),
+            _job_options(problem, stops, job),
+            None if on_progress is None else _sqp_progress(on_progress, job, result),
+        )
+        end = finish.x * job_scale.numpy()
+        taken = _better_end(
+            finish,
+            float(result.fun[job]),
+            float(result.max_violation[job]),
+            solver.feasibility_tolerance,
+            float(result.objective_scale[job]),
+        )
+        if taken:
+            x[job] = torch.from_numpy(end)
+        finishes[job] = (finish, taken)
+    return finishes
+
+
+def _job_options(problem: Problem, stops: _Stops, job: int) -> SQPOptions:
+    solver = problem.spec.solver
+    return SQPOptions(
+        tolerance_stationarity=solver.optimality_tolerance,
+        tolerance_feasibility=solver.feasibility_tolerance,
+        max_iterations=solver.sqp_iterations,
+        time_limit=max(stops.deadlines[job] - time.perf_counter(), 1e-3),
+        should_stop=lambda: bool(stops()[job]),
+    )
+
+
+def _better_end(
+    finish: SQPResult, fun: float, violation: float, tolerance: float, f_scale: float
+) -> bool:
+    """Whether the SQP's end beats the augmented Lagrangian's (``fun``, ``violation``):
+    converged, or feasible where that was not, or as feasible with a lower objective."""
+    if finish.status is Status.CONVERGED:
+        return True
+    feasible, was_feasible = finish.max_violation <= tolerance, violation <= tolerance
+    if feasible != was_feasible:
+        return feasible
+    if feasible:
+        return finish.fun / f_scale < fun
+    return finish.max_violation < violation
+
+
+def _sqp_progress(
+    on_progress: Callable[[Progress], None], job: int, result: MinimizeResult
+) -> Callable[[SQPIterate], None]:
+    """The optimizer's progress events for the SQP's iterations, counted on from its
+    inner iterations."""
+    done = int(result.iterations[job])
+    outer = int(result.outer_iterations[job]) + 1
+    f_scale = float(result.objective_scale[job])
+
+    def report(it: SQPIterate) -> None:
+        on_progress(
+            Progress(
+                job,
+                outer,
+                it.iteration,
+                done + it.iteration,
+                it.objective / f_scale,
+                it.max_violation,
+                it.step,
+            )
+        )
+
+    return report
+
+
+def finish_stage(
+    problem: Problem,
+    stage: int,
+    x: Tensor,
+    scale: Tensor,
+    f_scale: float,
+    multipliers: tuple[Tensor, Tensor],
+    options: SQPOptions,
+    callback: Callable[[SQPIterate], None] | None = None,
+) -> SQPResult:
+    """The SQP finish of one job's stage from its unknowns ``x (N,)``, in the
+    optimizer's units (``scale (N,)`` its variable scale, ``f_scale`` its objective
+    scale; ``multipliers``: its estimates ``(m_E,)``, ``(m_I,)`` for the unscaled
+    objective, which give the first quadratic model the Lagrangian's Hessian there).
+    The result's ``x`` is in the scaled unknowns ``z = x / scale``."""
+    linearization = StageLinearization(problem, stage, scale, f_scale)
+    z = np.clip((x / scale).detach().numpy(), linearization.lower, linearization.upper)
+    lam, mu = (m.detach().numpy() * f_scale for m in multipliers)
+    exact = problem.spec.solver.sqp_hessian == "exact"
+    return sl1qp(
+        linearization.linearize,
+        linearization.values,
+        z,
+        linearization.lower,
+        linearization.upper,
+        options,
+        hessian=None if exact else convexified(linearization.lagrangian_hessian(z, lam, mu)),
+        lagrangian_hessian=linearization.lagrangian_hessian if exact else None,
+        multipliers=(lam, mu),
+        callback=callback,
+    )
 
 
 def _restriction(problems: list[Problem], stage: int) -> Restriction:

@@ -1,0 +1,641 @@
+"""Sequential quadratic programming: Fletcher's Sl1QP with a trust region, to finish a
+solve the augmented Lagrangian brought close.
+
+For one problem::
+
+    minimize f(x)  subject to  c_E(x) = 0,  c_I(x) <= 0,  lower <= x <= upper
+
+each iteration linearizes every constraint and solves the elastic quadratic program
+
+    min_d  g^T d + d^T B d / 2 + nu (|c_E + J_E d|_1 + |max(0, c_I + J_I d)|_1)
+    s.t.   lower <= x + d <= upper,  |d|_inf <= radius
+
+(R. Fletcher, *Practical Methods of Optimization*, 2nd ed., Wiley 1987, Section 14.5;
+J. Nocedal and S. Wright, *Numerical Optimization*, 2nd ed., Springer 2006, Section
+18.5), which always has a solution, by Clarabel's interior-point method. The step is
+kept by the ratio of the l1 merit function's actual decrease ``phi = f + nu |c|_1`` to
+the model's; a rejected step gets one second-order correction (the same program with
+the constraints' values at ``x + d``, which meets their curvature along ``d``: without
+it the trust region shrank to 2e-4 on the synthesis' stage 2, the Maratos effect), then
+a smaller region. ``B`` is a given positive definite matrix at the start (the synthesis
+gives the objective's Gauss-Newton Hessian), then Powell's damped BFGS update of the
+Lagrangian's Hessian. The penalty ``nu`` grows when the multipliers of a step the
+region does not cut exceed half of it, or when a 1000 times larger penalty would make
+the linearized constraints much more feasible (a steering rule after Byrd, Nocedal and
+Waltz, 2008).
+
+Why it exists: the augmented Lagrangian's L-BFGS subproblems do the global work well
+(from a motion whose landing needs six times the ankles' torque limits to a feasible
+one) but end far from stationary, because their curvature pairs cannot follow which of
+thousands of inequality rows are active; with the rows linearized, an active set of
+about 90 rows is found at once and the iteration converges as Newton-like methods do.
+
+Arrays are NumPy float64: the quadratic programs are dense in ``n`` and solved on one
+point at a time. Each constraint's Jacobian is needed at every iteration, so this suits
+problems of a few hundred unknowns whose Jacobian is affordable.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from collections.abc import Callable
+from dataclasses import dataclass, field, replace
+
+import clarabel
+import numpy as np
+import scipy.sparse as sp
+import torch
+from torch import Tensor
+
+from solver.optimizer import Status
+
+# Trust-region steering: keep a step whose actual decrease is at least ACCEPT of the
+# model's; grow the region after a step at its edge that got GROW of it.
+ACCEPT, GROW = 0.1, 0.75
+# The steering rule compares with a program whose penalty is this much larger.
+STEERING_FACTOR = 1e3
+
+
+@dataclass(frozen=True)
+class Linearization:
+    """Values and first derivatives at one point ``x (n,)``: ``fun``, ``grad (n,)``,
+    ``c_eq (m_E,)``, ``c_ineq (m_I,)``, ``j_eq (m_E, n)``, ``j_ineq (m_I, n)``."""
+
+    fun: float
+    grad: np.ndarray
+    c_eq: np.ndarray
+    c_ineq: np.ndarray
+    j_eq: np.ndarray
+    j_ineq: np.ndarray
+
+    def shifted(self, c_eq: np.ndarray, c_ineq: np.ndarray, d: np.ndarray) -> Linearization:
+        """The same derivatives with the constraints' constants moved so that the
+        linearization at ``d`` takes the values ``c_eq``, ``c_ineq`` (the second-order
+        correction's program)."""
+        return Linearization(
+            self.fun,
+            self.grad,
+            c_eq - self.j_eq @ d,
+            c_ineq - self.j_ineq @ d,
+            self.j_eq,
+            self.j_ineq,
+        )
+
+
+# One point to its linearization; one point to (f, c_E, c_I) without derivatives.
+Linearize = Callable[[np.ndarray], Linearization]
+Values = Callable[[np.ndarray], tuple[float, np.ndarray, np.ndarray]]
+# (x, lam, mu) to the Lagrangian's Hessian (n, n).
+LagrangianHessian = Callable[[np.ndarray, np.ndarray, np.ndarray], np.ndarray]
+# Eigenvalues of a convexified Hessian are at least this fraction of the largest.
+EIGENVALUE_FLOOR = 1e-8
+
+
+@dataclass(frozen=True)
+class SQPOptions:
+    """Convergence as :class:`solver.optimizer.OptimizerOptions`: largest violation,
+    projected gradient of the Lagrangian ``|P(x - grad L) - x|_inf`` and complementarity
+    ``|min(-c_I, mu)|_inf`` within the tolerances. ``max_iterations`` counts
+    linearizations; ``time_limit`` wall-clock seconds; ``should_stop`` is asked before
+    each linearization (True ends ``cancelled``)."""
+
+    tolerance_stationarity: float = 1e-8
+    tolerance_feasibility: float = 1e-8
+    max_iterations: int = 100
+    initial_radius: float = 0.1
+    max_radius: float = 1e3
+    initial_penalty: float = 100.0
+    max_penalty: float = 1e10
+    time_limit: float | None = None
+    should_stop: Callable[[], bool] | None = field(default=None, compare=False)
+
+    def __post_init__(self) -> None:
+        for name in (
+            "tolerance_stationarity",
+            "tolerance_feasibility",
+            "initial_radius",
+            "max_radius",
+            "initial_penalty",
+            "max_penalty",
+        ):
+            if not getattr(self, name) > 0:
+                raise ValueError(f"options.{name} must be > 0, got {getattr(self, name)}")
+        if self.max_iterations < 1:
+            raise ValueError(f"options.max_iterations must be >= 1, got {self.max_iterations}")
+        if self.time_limit is not None and not self.time_limit > 0:
+            raise ValueError(f"options.time_limit must be > 0 or None, got {self.time_limit}")
+
+
+@dataclass(frozen=True)
+class SQPIterate:
+    """One iteration, as given to the callback: the linearizations so far, ``f``, the
+    largest violation, the stationarity, the step's ``|d|_inf``, the trust radius."""
+
+    iteration: int
+    objective: float
+    max_violation: float
+    stationarity: float
+    step: float
+    radius: float
+
+
+@dataclass(frozen=True)
+class SQPResult:
+    """How the solve ended: ``x (n,)`` the last accepted point, ``fun``, ``status``,
+    ``iterations`` (linearizations), ``max_violation``, ``stationarity`` and
+    ``complementarity`` at ``x`` with the multipliers ``multipliers_eq (m_E,)``,
+    ``multipliers_ineq (m_I,)`` (``grad f + J_E^T l_E + J_I^T l_I`` stationary), the
+    final ``penalty`` and ``wall_time`` seconds."""
+
+    x: np.ndarray
+    fun: float
+    status: Status
+    iterations: int
+    max_violation: float
+    stationarity: float
+    complementarity: float
+    multipliers_eq: np.ndarray
+    multipliers_ineq: np.ndarray
+    penalty: float
+    wall_time: float
+
+
+@dataclass(frozen=True)
+class _Step:
+    """A solved program: the step ``d (n,)``, multipliers ``lam (m_E,)``, ``mu (m_I,)``,
+    the model's predicted decrease of the merit function, the largest multiplier of a
+    row the step meets and the linearized l1 infeasibility at ``d``."""
+
+    d: np.ndarray
+    lam: np.ndarray
+    mu: np.ndarray
+    predicted: float
+    largest: float
+    infeasibility: float
+
+
+def l1_infeasibility(c_eq: np.ndarray, c_ineq: np.ndarray) -> float:
+    """``|c_E|_1 + |max(0, c_I)|_1``."""
+    return float(np.abs(c_eq).sum() + np.maximum(c_ineq, 0.0).sum())
+
+
+def max_violation(c_eq: np.ndarray, c_ineq: np.ndarray) -> float:
+    return float(max(np.abs(c_eq).max(initial=0.0), np.maximum(c_ineq, 0.0).max(initial=0.0)))
+
+
+def stationarity(
+    x: np.ndarray,
+    lin: Linearization,
+    lam: np.ndarray,
+    mu: np.ndarray,
+    lower: np.ndarray,
+    upper: np.ndarray,
+) -> float:
+    """``|P(x - grad L) - x|_inf`` over the bound box, ``L = f + lam c_E + mu c_I``."""
+    grad = lin.grad + lin.j_eq.T @ lam + lin.j_ineq.T @ mu
+    return float(np.abs(np.clip(x - grad, lower, upper) - x).max(initial=0.0))
+
+
+def complementarity(c_ineq: np.ndarray, mu: np.ndarray) -> float:
+    return float(np.abs(np.minimum(-c_ineq, mu)).max(initial=0.0))
+
+
+def _program(
+    lin: Linearization,
+    B: np.ndarray,
+    rows: np.ndarray,
+    step_lo: np.ndarray,
+    step_hi: np.ndarray,
+    nu: float,
+) -> tuple[sp.csc_matrix, np.ndarray, sp.csc_matrix, np.ndarray, np.ndarray, np.ndarray]:
+    """Clarabel's ``min x^T P x / 2 + q^T x, A x + s = b, s >= 0`` for the elastic
+    program over ``(d, t)``: one elastic ``t`` per equality row and per inequality row
+    violated at ``d = 0`` (the rows met there stay hard: ``d = 0`` meets them, so the
+    program is feasible). Returns it with the violated and the met rows' indices."""
+    n = lin.grad.shape[0]
+    violated, met = rows[lin.c_ineq[rows] > 0], rows[lin.c_ineq[rows] <= 0]
+    m_e, m_v, m_m = lin.c_eq.shape[0], violated.shape[0], met.shape[0]
+    m_t = m_e + m_v
+    eye_e, eye_v, eye_n = sp.identity(m_e), sp.identity(m_v), sp.identity(n)
+    A = sp.vstack(
+        [
+            sp.hstack([sp.csc_matrix(lin.j_eq), -eye_e, sp.csc_matrix((m_e, m_v))]),
+            sp.hstack([sp.csc_matrix(-lin.j_eq), -eye_e, sp.csc_matrix((m_e, m_v))]),
+            sp.hstack([sp.csc_matrix(lin.j_ineq[violated]), sp.csc_matrix((m_v, m_e)), -eye_v]),
+            sp.hstack([sp.csc_matrix(lin.j_ineq[met]), sp.csc_matrix((m_m, m_t))]),
+            sp.hstack([sp.csc_matrix((m_t, n)), -sp.identity(m_t)]),
+            sp.hstack([eye_n, sp.csc_matrix((n, m_t))]),
+            sp.hstack([-eye_n, sp.csc_matrix((n, m_t))]),
+        ],
+        format="csc",
+    )
+    b = np.concatenate(
+        [
+            -lin.c_eq,
+            lin.c_eq,
+            -lin.c_ineq[violated],
+            -lin.c_ineq[met],
+            np.zeros(m_t),
+            step_hi,
+            -step_lo,
+        ]
+    )
+    P = sp.block_diag([sp.csc_matrix(np.triu(B)), sp.csc_matrix((m_t, m_t))], format="csc")
+    q = np.concatenate([lin.grad, np.full(m_t, nu)])
+    return P, q, A, b, violated, met
+
+
+def solve_program(
+    lin: Linearization,
+    B: np.ndarray,
+    x: np.ndarray,
+    lower: np.ndarray,
+    upper: np.ndarray,
+    radius: float,
+    nu: float,
+) -> _Step:
+    """The elastic program's step within the bounds and the trust region (only the
+    inequality rows that can reach zero within it enter: ``c + |J|_1 radius >= 0``)."""
+    n = x.shape[0]
+    reach = np.abs(lin.j_ineq).sum(1) * radius
+    rows = np.nonzero(lin.c_ineq + reach >= 0)[0]
+    step_lo = np.minimum(np.maximum(lower - x, -radius), 0.0)
+    step_hi = np.maximum(np.minimum(upper - x, radius), 0.0)
+    P, q, A, b, violated, met = _program(lin, B, rows, step_lo, step_hi, nu)
+    settings = clarabel.DefaultSettings()
+    settings.verbose = False
+    # Tighter than Clarabel's 1e-8: the multipliers decide convergence at 1e-8.
+    settings.tol_gap_abs = settings.tol_gap_rel = settings.tol_feas = 1e-11
+    settings.tol_ktratio = 1e-9
+    solution = clarabel.DefaultSolver(
+        P, q, A, b, [clarabel.NonnegativeConeT(A.shape[0])], settings
+    ).solve()
+    d = np.clip(np.asarray(solution.x)[:n], step_lo, step_hi)
+    y = np.asarray(solution.z)
+    m_e, m_v = lin.c_eq.shape[0], violated.shape[0]
+    lam = y[:m_e] - y[m_e : 2 * m_e]
+    mu = np.zeros_like(lin.c_ineq)
+    mu[violated] = y[2 * m_e : 2 * m_e + m_v]
+    mu[met] = y[2 * m_e + m_v : 2 * m_e + m_v + met.shape[0]]
+    linear_eq = lin.c_eq + lin.j_eq @ d
+    linear_in = lin.c_ineq[rows] + lin.j_ineq[rows] @ d
+    infeasibility = l1_infeasibility(linear_eq, linear_in)
+    model = float(lin.grad @ d + 0.5 * d @ B @ d) + nu * infeasibility
+    predicted = nu * l1_infeasibility(lin.c_eq, lin.c_ineq) - model
+    # A row at its elastic bound (multiplier nu) is not met: its multiplier says
+    # nothing about the penalty the problem needs.
+    met_e = np.abs(linear_eq) < 1e-7
+    met_v = lin.c_ineq[violated] + lin.j_ineq[violated] @ d < 1e-7
+    elastic = np.concatenate([np.abs(lam)[met_e], mu[violated][met_v]])
+    largest = max(
+        float(elastic[elastic < 0.9 * nu].max(initial=0.0)), float(mu[met].max(initial=0.0))
+    )
+    return _Step(d, lam, mu, predicted, largest, infeasibility)
+
+
+def damped_bfgs(B: np.ndarray, s: np.ndarray, y: np.ndarray) -> np.ndarray:
+    """Powell's damped BFGS update of ``B (n, n)`` by the step ``s`` and the gradient
+    change ``y``: positive definite whatever ``s^T y`` is (Nocedal & Wright, Procedure
+    18.2)."""
+    bs = B @ s
+    sbs = float(s @ bs)
+    if not sbs > 0:
+        return B
+    sy = float(s @ y)
+    theta = 1.0 if sy >= 0.2 * sbs else 0.8 * sbs / (sbs - sy)
+    r = theta * y + (1.0 - theta) * bs
+    updated: np.ndarray = B - np.outer(bs, bs) / sbs + np.outer(r, r) / float(s @ r)
+    symmetric: np.ndarray = 0.5 * (updated + updated.T)
+    return symmetric
+
+
+def convexified(
+    H: np.ndarray, active: np.ndarray | None = None, floor: float = EIGENVALUE_FLOOR
+) -> np.ndarray:
+    """A positive definite stand-in for the symmetric Lagrangian Hessian ``H (n, n)``.
+
+    With the active constraints' Jacobian ``active (k, n)``: ``H + sigma active^T
+    active`` for the smallest ``sigma`` (in powers of ten from ``|H| / |A^T A|``) that
+    makes it positive definite. Where the Hessian is positive definite on the active
+    constraints' tangent space (a strict local minimum), that adds curvature only
+    across it, where the linearized constraints fix the step anyway, and keeps the
+    Newton step along it (as the augmented Lagrangian's Hessian does). Otherwise, or
+    without constraints, each eigenvalue is replaced by its magnitude, at least
+    ``floor`` times the largest (a modified Newton step, Nocedal & Wright Section 3.4).
+    Flipping the sign of negative eigenvalues alone stalled the synthesis' stage 2
+    at stationarity 5e-3: across the constraints the true Hessian has 20 negative
+    eigenvalues there, and flipping them also stiffened the directions along them."""
+    H = 0.5 * (H + H.T)
+    if active is not None and active.shape[0]:
+        gram = active.T @ active
+        base = float(np.abs(H).max(initial=0.0)) / max(float(np.abs(gram).max()), 1e-300)
+        for power in range(9):
+            B: np.ndarray = H + base * 10.0**power * gram
+            w = np.linalg.eigvalsh(B)
+            if w[0] > floor * abs(w[-1]):
+                return B
+    w, V = np.linalg.eigh(H)
+    top = float(np.abs(w).max(initial=0.0))
+    magnitudes = np.maximum(np.abs(w), floor * top if top > 0 else 1.0)
+    result: np.ndarray = (V * magnitudes) @ V.T
+    return result
+
+
+def _active_rows(lin: Linearization, mu: np.ndarray, tolerance: float) -> np.ndarray:
+    """``(k, n)`` Jacobian rows of the equality constraints and of the inequalities
+    with a positive multiplier or within ``tolerance`` of active."""
+    largest = float(mu.max(initial=0.0))
+    active = (
+        (mu > 1e-8 * largest) | (np.abs(lin.c_ineq) <= tolerance)
+        if largest > 0
+        else (np.abs(lin.c_ineq) <= tolerance)
+    )
+    rows: np.ndarray = np.vstack([lin.j_eq, lin.j_ineq[active]])
+    return rows
+
+
+def _lagrangian_gradient(lin: Linearization, lam: np.ndarray, mu: np.ndarray) -> np.ndarray:
+    grad: np.ndarray = lin.grad + lin.j_eq.T @ lam + lin.j_ineq.T @ mu
+    return grad
+
+
+class _Clock:
+    def __init__(self, options: SQPOptions) -> None:
+        self.started = time.perf_counter()
+        self.options = options
+
+    def elapsed(self) -> float:
+        return time.perf_counter() - self.started
+
+    def stop(self) -> Status | None:
+        if self.options.should_stop is not None and self.options.should_stop():
+            return Status.CANCELLED
+        limit = self.options.time_limit
+        if limit is not None and self.elapsed() >= limit:
+            return Status.TIME_LIMIT
+        return None
+
+
+def sl1qp(
+    linearize: Linearize,
+    values: Values,
+    x0: np.ndarray,
+    lower: np.ndarray,
+    upper: np.ndarray,
+    options: SQPOptions | None = None,
+    hessian: np.ndarray | None = None,
+    lagrangian_hessian: LagrangianHessian | None = None,
+    multipliers: tuple[np.ndarray, np.ndarray] | None = None,
+    callback: Callable[[SQPIterate], None] | None = None,
+) -> SQPResult:
+    """Minimize from ``x0 (n,)`` within ``lower``, ``upper`` (``(n,)``, may be infinite);
+    ``hessian (n, n)``: the first ``B`` (positive definite; default the identity);
+    ``lagrangian_hessian(x, lam, mu)``: the Lagrangian's Hessian ``(n, n)``, used
+    (:func:`convexified`) instead of the BFGS update: from the start, with
+    ``multipliers`` (estimates ``(m_E,)``, ``(m_I,)`` at ``x0``), else from the second
+    iteration.
+    ``ValueError`` for a start outside the bounds or a non-finite first point."""
+    options = options or SQPOptions()
+    x = np.asarray(x0, dtype=np.float64).copy()
+    n = x.shape[0]
+    if lower.shape != (n,) or upper.shape != (n,):
+        raise ValueError(f"lower and upper must have shape ({n},)")
+    if np.any(x < lower) or np.any(x > upper):
+        raise ValueError("x0 must lie within the bounds")
+    clock = _Clock(options)
+    lin = linearize(x)
+    if not (math.isfinite(lin.fun) and np.isfinite(lin.grad).all()):
+        raise ValueError("the objective or its gradient is not finite at x0")
+    B = np.eye(n) if hessian is None else np.array(hessian, dtype=np.float64)
+    if lagrangian_hessian is not None and multipliers is not None:
+        active = _active_rows(lin, multipliers[1], options.tolerance_feasibility)
+        B = convexified(lagrangian_hessian(x, *multipliers), active)
+    radius, nu = options.initial_radius, options.initial_penalty
+    lam, mu = np.zeros_like(lin.c_eq), np.zeros_like(lin.c_ineq)
+    status: Status | None = None
+    iterations = 1
+    measures = _measures(x, lin, lam, mu, lower, upper)
+    while True:
+        if iterations > 1 and _converged(measures, options):
+            status = Status.CONVERGED
+            break
+        status = clock.stop()
+        if status is not None:
+            break
+        if iterations >= options.max_iterations:
+            status = Status.MAX_ITERATIONS
+            break
+        outcome = _trust_region_step(lin, B, x, lower, upper, values, radius, nu, options)
+        if outcome is None:
+            # The region collapsed: no step the model trusts lowers the merit function.
+            status = (
+                Status.INFEASIBLE
+                if measures[0] > options.tolerance_feasibility
+                else Status.MAX_ITERATIONS
+            )
+            break
+        step, radius, nu, infeasible = outcome
+        if infeasible:
+            status = Status.INFEASIBLE
+            break
+        new = linearize(x + step.d)
+        iterations += 1
+        if not (math.isfinite(new.fun) and np.isfinite(new.grad).all()):
+            status = Status.NUMERICAL_ERROR
+            break
+        y = _lagrangian_gradient(new, step.lam, step.mu) - _lagrangian_gradient(
+            lin, step.lam, step.mu
+        )
+        if lagrangian_hessian is None:
+            B = damped_bfgs(B, step.d, y)
+        else:
+            active = _active_rows(new, step.mu, options.tolerance_feasibility)
+            B = convexified(lagrangian_hessian(x + step.d, step.lam, step.mu), active)
+        x, lin, lam, mu = x + step.d, new, step.lam, step.mu
+        measures = _measures(x, lin, lam, mu, lower, upper)
+        if callback is not None:
+            callback(
+                SQPIterate(
+                    iterations,
+                    lin.fun,
+                    measures[0],
+                    measures[1],
+                    float(np.abs(step.d).max(initial=0.0)),
+                    radius,
+                )
+            )
+    return SQPResult(
+        x=x,
+        fun=lin.fun,
+        status=status,
+        iterations=iterations,
+        max_violation=measures[0],
+        stationarity=measures[1],
+        complementarity=measures[2],
+        multipliers_eq=lam,
+        multipliers_ineq=mu,
+        penalty=nu,
+        wall_time=clock.elapsed(),
+    )
+
+
+def _measures(
+    x: np.ndarray,
+    lin: Linearization,
+    lam: np.ndarray,
+    mu: np.ndarray,
+    lower: np.ndarray,
+    upper: np.ndarray,
+) -> tuple[float, float, float]:
+    """Violation, stationarity and complementarity at ``x`` with ``(lam, mu)``."""
+    return (
+        max_violation(lin.c_eq, lin.c_ineq),
+        stationarity(x, lin, lam, mu, lower, upper),
+        complementarity(lin.c_ineq, mu),
+    )
+
+
+def _converged(measures: tuple[float, float, float], options: SQPOptions) -> bool:
+    violation, station, complement = measures
+    return (
+        violation <= options.tolerance_feasibility
+        and station <= options.tolerance_stationarity
+        and complement <= options.tolerance_feasibility
+    )
+
+
+def _penalty_too_small(
+    lin: Linearization,
+    B: np.ndarray,
+    x: np.ndarray,
+    lower: np.ndarray,
+    upper: np.ndarray,
+    radius: float,
+    nu: float,
+    step: _Step,
+    options: SQPOptions,
+) -> tuple[bool, bool]:
+    """Whether ``nu`` must grow, and whether the point is a stationary point of the
+    infeasibility (no step, whatever the penalty, makes the linearization more
+    feasible: the problem is locally infeasible)."""
+    if float(np.abs(step.d).max(initial=0.0)) < 0.9 * radius and step.largest > 0.5 * nu:
+        return True, False
+    if step.infeasibility <= options.tolerance_feasibility:
+        return False, False
+    base = l1_infeasibility(lin.c_eq, lin.c_ineq)
+    best = solve_program(lin, B, x, lower, upper, radius, STEERING_FACTOR * nu).infeasibility
+    if base - best <= 1e-8 * max(1.0, base):
+        # No step in the region makes the linearization more feasible: a stationary
+        # point of the infeasibility.
+        return False, max_violation(lin.c_eq, lin.c_ineq) > options.tolerance_feasibility
+    if nu >= options.max_penalty:
+        return False, False
+    return base - step.infeasibility < 0.5 * (base - best), False
+
+
+def _trust_region_step(
+    lin: Linearization,
+    B: np.ndarray,
+    x: np.ndarray,
+    lower: np.ndarray,
+    upper: np.ndarray,
+    values: Values,
+    radius: float,
+    nu: float,
+    options: SQPOptions,
+) -> tuple[_Step, float, float, bool] | None:
+    """An accepted step with the next radius and penalty, and whether the point is
+    locally infeasible; None when the region shrank to nothing."""
+    while radius > 1e-12 * max(1.0, float(np.abs(x).max(initial=0.0))):
+        step = solve_program(lin, B, x, lower, upper, radius, nu)
+        grow, infeasible = _penalty_too_small(lin, B, x, lower, upper, radius, nu, step, options)
+        if infeasible:
+            return step, radius, nu, True
+        if grow and nu < options.max_penalty:
+            nu = min(max(2.0 * step.largest, 2.0 * nu), options.max_penalty)
+            continue
+        phi = lin.fun + nu * l1_infeasibility(lin.c_eq, lin.c_ineq)
+        length = float(np.abs(step.d).max(initial=0.0))
+        if step.predicted <= 1e-14 * max(1.0, abs(phi)):
+            return step, radius, nu, False  # the model sees nothing left to gain
+        ratio, c_eq_d, c_in_d = _ratio(values, x, step.d, step.predicted, phi, nu)
+        if ratio < ACCEPT and np.isfinite(c_eq_d).all() and np.isfinite(c_in_d).all():
+            corrected = solve_program(
+                lin.shifted(c_eq_d, c_in_d, step.d), B, x, lower, upper, radius, nu
+            )
+            # Judged against the first program's model: the correction only moves the
+            # step onto the constraints' curvature.
+            corrected_ratio = _ratio(values, x, corrected.d, step.predicted, phi, nu)[0]
+            if corrected_ratio >= ACCEPT:
+                step, ratio = replace(corrected, predicted=step.predicted), corrected_ratio
+        if ratio >= ACCEPT:
+            if ratio > GROW and length >= 0.9 * radius:
+                radius = min(2.0 * radius, options.max_radius)
+            return step, radius, nu, False
+        radius = 0.25 * length
+    return None
+
+
+def _ratio(
+    values: Values, x: np.ndarray, d: np.ndarray, predicted: float, phi: float, nu: float
+) -> tuple[float, np.ndarray, np.ndarray]:
+    """The merit function's actual decrease over the model's ``predicted`` (-inf where
+    the trial point is not finite), and the constraints there."""
+    f, c_eq, c_ineq = values(x + d)
+    trial = f + nu * l1_infeasibility(c_eq, c_ineq)
+    if not math.isfinite(trial):
+        return -math.inf, c_eq, c_ineq
+    return (phi - trial) / predicted, c_eq, c_ineq
+
+
+def linearization_of(
+    fun: Callable[[Tensor], Tensor],
+    eq: Callable[[Tensor], Tensor] | None = None,
+    ineq: Callable[[Tensor], Tensor] | None = None,
+) -> tuple[Linearize, Values]:
+    """:func:`sl1qp`'s callbacks for batched torch functions of ``x (B, n)`` (the
+    optimizer's ``fun``, ``eq``, ``ineq``), on one point at a time: gradients and
+    Jacobians by torch autograd."""
+
+    def evaluate(x: np.ndarray) -> tuple[Tensor, Tensor, Tensor]:
+        point = torch.as_tensor(x, dtype=torch.float64)[None]
+        none = point.new_zeros(1, 0)
+        return (
+            fun(point)[0],
+            (eq(point) if eq is not None else none)[0],
+            (ineq(point) if ineq is not None else none)[0],
+        )
+
+    def values(x: np.ndarray) -> tuple[float, np.ndarray, np.ndarray]:
+        with torch.no_grad():
+            f, c_eq, c_ineq = evaluate(x)
+        return float(f), c_eq.numpy(), c_ineq.numpy()
+
+    def linearize(x: np.ndarray) -> Linearization:
+        f, c_eq, c_ineq = evaluate(x)
+        point = torch.as_tensor(x, dtype=torch.float64)
+        return Linearization(
+            fun=float(f),
+            grad=_jacobian(fun, point).reshape(-1),
+            c_eq=c_eq.detach().numpy(),
+            c_ineq=c_ineq.detach().numpy(),
+            j_eq=_jacobian(eq, point) if eq is not None else np.zeros((0, x.shape[0])),
+            j_ineq=_jacobian(ineq, point) if ineq is not None else np.zeros((0, x.shape[0])),
+        )
+
+    return linearize, values
+
+
+def _jacobian(function: Callable[[Tensor], Tensor], point: Tensor) -> np.ndarray:
+    """``(m, n)`` Jacobian of a batched function at one point ``(n,)``, by reverse mode
+    (one pass per row)."""
+    x = point.detach().clone().requires_grad_(True)
+    rows = function(x[None])[0].reshape(-1)
+    if rows.numel() == 0:
+        return np.zeros((0, point.shape[0]))
+    grads = [
+        torch.autograd.grad(row, x, retain_graph=True, allow_unused=True)[0]
+        for row in rows.unbind()
+    ]
+    return np.stack([np.zeros(point.shape[0]) if g is None else g.detach().numpy() for g in grads])

@@ -1,0 +1,164 @@
+"""The Sl1QP finish (solver.sqp) against IPOPT on the Hock-Schittkowski problems, its
+KKT points checked by autograd, and its edges: infeasible problems, the Maratos effect,
+limits, bad input."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+import torch
+from torch import Tensor
+
+from solver.optimizer import Status
+from solver.sqp import SQPOptions, SQPResult, damped_bfgs, linearization_of, sl1qp
+from tests.hock_schittkowski import PROBLEMS, HSProblem
+from tests.test_optimizer import reference_solutions_of
+
+REGULAR = [name for name in PROBLEMS if name != "hs13"]
+
+
+def solve(problem: HSProblem, **options: object) -> SQPResult:
+    linearize, values = linearization_of(problem.fun, problem.eq, problem.ineq)
+    lower, upper = np.array(problem.lower), np.array(problem.upper)
+    x0 = np.clip(np.array(problem.x0), lower, upper)
+    return sl1qp(linearize, values, x0, lower, upper, SQPOptions(**options))  # type: ignore[arg-type]
+
+
+@pytest.mark.parametrize("name", REGULAR)
+def test_reaches_ipopts_optimum(name: str) -> None:
+    result = solve(PROBLEMS[name], max_iterations=200)
+    assert result.status is Status.CONVERGED
+    reference = reference_solutions_of(name)["ipopt"]
+    assert abs(result.fun - reference) <= 1e-6 * max(1.0, abs(reference))
+
+
+def lagrangian_gradient(problem: HSProblem, result: SQPResult) -> Tensor:
+    """``grad f + J_E^T l + J_I^T m`` at the result, by autograd on the problem's own
+    functions (not the solver's linearization)."""
+    x = torch.tensor(result.x[None], requires_grad=True)
+    lagrangian = problem.fun(x).sum()
+    if problem.eq is not None:
+        lagrangian = lagrangian + (problem.eq(x)[0] * torch.from_numpy(result.multipliers_eq)).sum()
+    if problem.ineq is not None:
+        lagrangian = (
+            lagrangian + (problem.ineq(x)[0] * torch.from_numpy(result.multipliers_ineq)).sum()
+        )
+    (grad,) = torch.autograd.grad(lagrangian, x)
+    return grad[0]
+
+
+@pytest.mark.parametrize("name", REGULAR)
+def test_the_end_is_a_kkt_point(name: str) -> None:
+    problem = PROBLEMS[name]
+    result = solve(problem, max_iterations=200)
+    grad = lagrangian_gradient(problem, result).numpy()
+    lower, upper = np.array(problem.lower), np.array(problem.upper)
+    projected = np.clip(result.x - grad, lower, upper) - result.x
+    assert np.abs(projected).max() <= 1e-7
+    assert (result.multipliers_ineq >= -1e-9).all()
+    if problem.ineq is not None:
+        with torch.no_grad():
+            c = problem.ineq(torch.tensor(result.x[None]))[0].numpy()
+        assert (c <= 1e-8).all()
+        assert np.abs(np.minimum(-c, result.multipliers_ineq)).max() <= 1e-7
+
+
+def test_hs13_degenerate_optimum_ends_near_it() -> None:
+    """HS 13's optimum sits on a cusp where no multiplier exists: no KKT point to
+    converge to, but the iterates approach it and the solve ends cleanly."""
+    result = solve(PROBLEMS["hs13"], max_iterations=100)
+    assert result.status is Status.MAX_ITERATIONS
+    assert abs(result.fun - 1.0) < 1e-3
+    assert result.max_violation < 1e-8
+
+
+def circle() -> tuple[object, object]:
+    """Powell's example of the Maratos effect (Nocedal & Wright, Example 15.4):
+    ``min 2 (x1^2 + x2^2 - 1) - x1`` on the unit circle, solution ``(1, 0)``."""
+
+    def fun(x: Tensor) -> Tensor:
+        return 2 * (x[:, 0] ** 2 + x[:, 1] ** 2 - 1) - x[:, 0]
+
+    def eq(x: Tensor) -> Tensor:
+        return (x[:, 0] ** 2 + x[:, 1] ** 2 - 1)[:, None]
+
+    return linearization_of(fun, eq)
+
+
+def test_second_order_correction_overcomes_the_maratos_effect() -> None:
+    linearize, values = circle()
+    x0 = np.array([math.cos(0.3), math.sin(0.3)])
+    bound = np.full(2, math.inf)
+    # The Lagrangian's Hessian at the solution (multiplier -3/2) is the identity.
+    result = sl1qp(linearize, values, x0, -bound, bound, SQPOptions(initial_radius=1.0))  # type: ignore[arg-type]
+    assert result.status is Status.CONVERGED
+    assert np.allclose(result.x, [1.0, 0.0], atol=1e-8)
+    assert result.iterations <= 10
+    assert result.multipliers_eq[0] == pytest.approx(-1.5, abs=1e-7)
+
+
+def test_an_infeasible_problem_ends_infeasible() -> None:
+    """``x1^2 + x2^2 <= -1`` has no solution; the iterates reach the minimum of the
+    infeasibility (the origin) and stop there."""
+    linearize, values = linearization_of(
+        lambda x: (x * x).sum(-1) + x[:, 0],
+        ineq=lambda x: ((x * x).sum(-1) + 1.0)[:, None],
+    )
+    bound = np.full(2, 10.0)
+    result = sl1qp(
+        linearize, values, np.array([1.0, 2.0]), -bound, bound, SQPOptions(max_iterations=200)
+    )
+    assert result.status is Status.INFEASIBLE
+    assert result.max_violation == pytest.approx(1.0, abs=1e-6)
+
+
+def test_bounds_hold_and_a_bound_constrained_optimum_is_found() -> None:
+    linearize, values = linearization_of(lambda x: ((x - 3.0) ** 2).sum(-1))
+    lower, upper = np.array([-1.0, -1.0]), np.array([1.0, 5.0])
+    result = sl1qp(linearize, values, np.zeros(2), lower, upper)
+    assert result.status is Status.CONVERGED
+    assert np.allclose(result.x, [1.0, 3.0], atol=1e-8)
+
+
+def test_cancellation_and_iteration_limit() -> None:
+    problem = PROBLEMS["hs71"]
+    assert solve(problem, should_stop=lambda: True).status is Status.CANCELLED
+    limited = solve(problem, max_iterations=2)
+    assert limited.status is Status.MAX_ITERATIONS
+    assert limited.iterations == 2
+
+
+def test_damped_bfgs_stays_positive_definite() -> None:
+    """Along an indefinite Hessian's steps (half of them negative curvature) the
+    update keeps ``B`` symmetric positive definite."""
+    rng = np.random.default_rng(0)
+    hessian = np.diag([3.0, 1.0, -1.0, -2.0])
+    B = np.eye(4)
+    for _ in range(20):
+        s = rng.normal(size=4)
+        B = damped_bfgs(B, s, hessian @ s)
+        assert np.allclose(B, B.T)
+        eigenvalues = np.linalg.eigvalsh(B)
+        assert eigenvalues.min() > 1e-12 * eigenvalues.max()
+
+
+@pytest.mark.parametrize(
+    ("field", "value"),
+    [
+        ("max_iterations", 0),
+        ("initial_radius", 0.0),
+        ("tolerance_stationarity", -1.0),
+        ("time_limit", 0.0),
+    ],
+)
+def test_invalid_options(field: str, value: object) -> None:
+    with pytest.raises(ValueError, match=field):
+        SQPOptions(**{field: value})  # type: ignore[arg-type]
+
+
+def test_a_start_outside_the_bounds_is_refused() -> None:
+    linearize, values = linearization_of(lambda x: (x * x).sum(-1))
+    with pytest.raises(ValueError, match="bounds"):
+        sl1qp(linearize, values, np.array([2.0]), np.array([-1.0]), np.array([1.0]))
