@@ -184,19 +184,6 @@ def max_violation(c_eq: np.ndarray, c_ineq: np.ndarray) -> float:
     return float(max(np.abs(c_eq).max(initial=0.0), np.maximum(c_ineq, 0.0).max(initial=0.0)))
 
 
-def stationarity(
-    x: np.ndarray,
-    lin: Linearization,
-    lam: np.ndarray,
-    mu: np.ndarray,
-    lower: np.ndarray,
-    upper: np.ndarray,
-) -> float:
-    """``|P(x - grad L) - x|_inf`` over the bound box, ``L = f + lam c_E + mu c_I``."""
-    grad = lin.grad + lin.j_eq.T @ lam + lin.j_ineq.T @ mu
-    return float(np.abs(np.clip(x - grad, lower, upper) - x).max(initial=0.0))
-
-
 def complementarity(c_ineq: np.ndarray, mu: np.ndarray) -> float:
     return float(np.abs(np.minimum(-c_ineq, mu)).max(initial=0.0))
 
@@ -246,17 +233,22 @@ def _program(
     return P, q, A, b, violated, met
 
 
-def solve_program(
-    lin: Linearization,
-    B: np.ndarray,
-    x: np.ndarray,
-    lower: np.ndarray,
-    upper: np.ndarray,
-    radius: float,
-    nu: float,
-) -> _Step:
+@dataclass(frozen=True)
+class _Model:
+    """The quadratic model at the current point ``x (n,)``: its linearization, ``B (n,
+    n)`` and the bounds ``(n,)``."""
+
+    lin: Linearization
+    B: np.ndarray
+    x: np.ndarray
+    lower: np.ndarray
+    upper: np.ndarray
+
+
+def _solve_program(model: _Model, radius: float, nu: float) -> _Step:
     """The elastic program's step within the bounds and the trust region (only the
     inequality rows that can reach zero within it enter: ``c + |J|_1 radius >= 0``)."""
+    lin, B, x, lower, upper = model.lin, model.B, model.x, model.lower, model.upper
     n = x.shape[0]
     reach = np.abs(lin.j_ineq).sum(1) * radius
     rows = np.nonzero(lin.c_ineq + reach >= 0)[0]
@@ -281,8 +273,8 @@ def solve_program(
     linear_eq = lin.c_eq + lin.j_eq @ d
     linear_in = lin.c_ineq[rows] + lin.j_ineq[rows] @ d
     infeasibility = l1_infeasibility(linear_eq, linear_in)
-    model = float(lin.grad @ d + 0.5 * d @ B @ d) + nu * infeasibility
-    predicted = nu * l1_infeasibility(lin.c_eq, lin.c_ineq) - model
+    at_step = float(lin.grad @ d + 0.5 * d @ B @ d) + nu * infeasibility
+    predicted = nu * l1_infeasibility(lin.c_eq, lin.c_ineq) - at_step
     # A row at its elastic bound (multiplier nu) is not met: its multiplier says
     # nothing about the penalty the problem needs.
     met_e = np.abs(linear_eq) < 1e-7
@@ -426,7 +418,7 @@ def sl1qp(
         if iterations >= options.max_iterations:
             status = Status.MAX_ITERATIONS
             break
-        outcome = _trust_region_step(lin, B, x, lower, upper, values, radius, nu, options)
+        outcome = _trust_region_step(_Model(lin, B, x, lower, upper), values, radius, nu, options)
         if outcome is None:
             # The region collapsed: no step the model trusts lowers the merit function.
             status = (
@@ -488,10 +480,12 @@ def _measures(
     lower: np.ndarray,
     upper: np.ndarray,
 ) -> tuple[float, float, float]:
-    """Violation, stationarity and complementarity at ``x`` with ``(lam, mu)``."""
+    """Violation, stationarity (``|P(x - grad L) - x|_inf`` over the bound box, ``L = f +
+    lam c_E + mu c_I``) and complementarity at ``x`` with ``(lam, mu)``."""
+    projected = np.clip(x - _lagrangian_gradient(lin, lam, mu), lower, upper) - x
     return (
         max_violation(lin.c_eq, lin.c_ineq),
-        stationarity(x, lin, lam, mu, lower, upper),
+        float(np.abs(projected).max(initial=0.0)),
         complementarity(lin.c_ineq, mu),
     )
 
@@ -506,15 +500,7 @@ def _converged(measures: tuple[float, float, float], options: SQPOptions) -> boo
 
 
 def _penalty_too_small(
-    lin: Linearization,
-    B: np.ndarray,
-    x: np.ndarray,
-    lower: np.ndarray,
-    upper: np.ndarray,
-    radius: float,
-    nu: float,
-    step: _Step,
-    options: SQPOptions,
+    model: _Model, radius: float, nu: float, step: _Step, options: SQPOptions
 ) -> tuple[bool, bool]:
     """Whether ``nu`` must grow, and whether the point is a stationary point of the
     infeasibility (no step, whatever the penalty, makes the linearization more
@@ -523,8 +509,9 @@ def _penalty_too_small(
         return True, False
     if step.infeasibility <= options.tolerance_feasibility:
         return False, False
+    lin = model.lin
     base = l1_infeasibility(lin.c_eq, lin.c_ineq)
-    best = solve_program(lin, B, x, lower, upper, radius, STEERING_FACTOR * nu).infeasibility
+    best = _solve_program(model, radius, STEERING_FACTOR * nu).infeasibility
     if base - best <= 1e-8 * max(1.0, base):
         # No step in the region makes the linearization more feasible: a stationary
         # point of the infeasibility.
@@ -535,21 +522,14 @@ def _penalty_too_small(
 
 
 def _trust_region_step(
-    lin: Linearization,
-    B: np.ndarray,
-    x: np.ndarray,
-    lower: np.ndarray,
-    upper: np.ndarray,
-    values: Values,
-    radius: float,
-    nu: float,
-    options: SQPOptions,
+    model: _Model, values: Values, radius: float, nu: float, options: SQPOptions
 ) -> tuple[_Step, float, float, bool] | None:
     """An accepted step with the next radius and penalty, and whether the point is
     locally infeasible; None when the region shrank to nothing."""
+    lin, x = model.lin, model.x
     while radius > 1e-12 * max(1.0, float(np.abs(x).max(initial=0.0))):
-        step = solve_program(lin, B, x, lower, upper, radius, nu)
-        grow, infeasible = _penalty_too_small(lin, B, x, lower, upper, radius, nu, step, options)
+        step = _solve_program(model, radius, nu)
+        grow, infeasible = _penalty_too_small(model, radius, nu, step, options)
         if infeasible:
             return step, radius, nu, True
         if grow and nu < options.max_penalty:
@@ -561,9 +541,8 @@ def _trust_region_step(
             return step, radius, nu, False  # the model sees nothing left to gain
         ratio, c_eq_d, c_in_d = _ratio(values, x, step.d, step.predicted, phi, nu)
         if ratio < ACCEPT and np.isfinite(c_eq_d).all() and np.isfinite(c_in_d).all():
-            corrected = solve_program(
-                lin.shifted(c_eq_d, c_in_d, step.d), B, x, lower, upper, radius, nu
-            )
+            shifted = replace(model, lin=lin.shifted(c_eq_d, c_in_d, step.d))
+            corrected = _solve_program(shifted, radius, nu)
             # Judged against the first program's model: the correction only moves the
             # step onto the constraints' curvature.
             corrected_ratio = _ratio(values, x, corrected.d, step.predicted, phi, nu)[0]
