@@ -19,9 +19,10 @@ the constraints' values at ``x + d``, which meets their curvature along ``d``: w
 it the trust region shrank to 2e-4 on the synthesis' stage 2, the Maratos effect), then
 a smaller region. ``B`` is a given positive definite matrix at the start (the synthesis
 gives the objective's Gauss-Newton Hessian), then Powell's damped BFGS update of the
-Lagrangian's Hessian. The penalty ``nu`` grows tenfold when a 1000 times larger
-penalty would make the linearized constraints much more feasible (a steering rule after
-Byrd, Nocedal and Waltz, 2008).
+Lagrangian's Hessian. The penalty ``nu`` grows when the multipliers of a step the
+region does not cut exceed half of it, or when a 1000 times larger penalty would make
+the linearized constraints much more feasible (a steering rule after Byrd, Nocedal and
+Waltz, 2008).
 
 Why it exists: the augmented Lagrangian's L-BFGS subproblems do the global work well
 (from a motion whose landing needs six times the ankles' torque limits to a feasible
@@ -52,9 +53,8 @@ from solver.optimizer import Status
 # Trust-region steering: keep a step whose actual decrease is at least ACCEPT of the
 # model's; grow the region after a step at its edge that got GROW of it.
 ACCEPT, GROW = 0.1, 0.75
-# The steering rule compares with a program whose penalty is this much larger, and
-# raises the penalty by PENALTY_GROWTH at a time.
-STEERING_FACTOR, PENALTY_GROWTH = 1e3, 10.0
+# The steering rule compares with a program whose penalty is this much larger.
+STEERING_FACTOR = 1e3
 
 
 @dataclass(frozen=True)
@@ -164,13 +164,14 @@ class SQPResult:
 @dataclass(frozen=True)
 class _Step:
     """A solved program: the step ``d (n,)``, multipliers ``lam (m_E,)``, ``mu (m_I,)``,
-    the model's predicted decrease of the merit function and the linearized l1
-    infeasibility at ``d``."""
+    the model's predicted decrease of the merit function, the largest multiplier of a
+    row the step meets and the linearized l1 infeasibility at ``d``."""
 
     d: np.ndarray
     lam: np.ndarray
     mu: np.ndarray
     predicted: float
+    largest: float
     infeasibility: float
 
 
@@ -274,7 +275,15 @@ def _solve_program(model: _Model, radius: float, nu: float) -> _Step:
     infeasibility = l1_infeasibility(linear_eq, linear_in)
     at_step = float(lin.grad @ d + 0.5 * d @ B @ d) + nu * infeasibility
     predicted = nu * l1_infeasibility(lin.c_eq, lin.c_ineq) - at_step
-    return _Step(d, lam, mu, predicted, infeasibility)
+    # A row at its elastic bound (multiplier nu) is not met: its multiplier says
+    # nothing about the penalty the problem needs.
+    met_e = np.abs(linear_eq) < 1e-7
+    met_v = lin.c_ineq[violated] + lin.j_ineq[violated] @ d < 1e-7
+    elastic = np.concatenate([np.abs(lam)[met_e], mu[violated][met_v]])
+    largest = max(
+        float(elastic[elastic < 0.9 * nu].max(initial=0.0)), float(mu[met].max(initial=0.0))
+    )
+    return _Step(d, lam, mu, predicted, largest, infeasibility)
 
 
 def damped_bfgs(B: np.ndarray, s: np.ndarray, y: np.ndarray) -> np.ndarray:
@@ -496,12 +505,8 @@ def _penalty_too_small(
     """Whether ``nu`` must grow, and whether the point is a stationary point of the
     infeasibility (no step, whatever the penalty, makes the linearization more
     feasible: the problem is locally infeasible)."""
-    # Where the step meets the linearized constraints the model's decrease is its own
-    # (d = 0 was a candidate) and any penalty serves. A multiplier rule (nu above the
-    # met rows' multipliers) misled on the synthesis: some of its active rows are
-    # linearly dependent, so their multipliers are not unique and the interior-point
-    # method returns ones that grow with nu (0.6 nu, doubling it six times in one
-    # iteration, to 1.3e4 against least-squares multipliers below 200).
+    if float(np.abs(step.d).max(initial=0.0)) < 0.9 * radius and step.largest > 0.5 * nu:
+        return True, False
     if step.infeasibility <= options.tolerance_feasibility:
         return False, False
     lin = model.lin
@@ -528,7 +533,7 @@ def _trust_region_step(
         if infeasible:
             return step, radius, nu, True
         if grow and nu < options.max_penalty:
-            nu = min(PENALTY_GROWTH * nu, options.max_penalty)
+            nu = min(max(2.0 * step.largest, 2.0 * nu), options.max_penalty)
             continue
         phi = lin.fun + nu * l1_infeasibility(lin.c_eq, lin.c_ineq)
         length = float(np.abs(step.d).max(initial=0.0))

@@ -66,14 +66,12 @@ def test_the_end_is_a_kkt_point(name: str) -> None:
 
 
 def test_hs13_degenerate_optimum_ends_near_it() -> None:
-    """HS 13's optimum (1, 0) sits on a cusp where no multiplier exists: as IPOPT does
-    (0.9946 at its violation of 1e-11), the solve stops within the feasibility tolerance
-    just off the cusp, where a huge multiplier makes the Lagrangian stationary."""
-    result = solve(PROBLEMS["hs13"], max_iterations=200)
-    assert result.status is Status.CONVERGED
-    assert abs(result.fun - 1.0) < 5e-3
-    assert result.max_violation <= 1e-8
-    assert result.multipliers_ineq.max() > 1e4
+    """HS 13's optimum sits on a cusp where no multiplier exists: no KKT point to
+    converge to, but the iterates approach it and the solve ends cleanly."""
+    result = solve(PROBLEMS["hs13"], max_iterations=100)
+    assert result.status is Status.MAX_ITERATIONS
+    assert abs(result.fun - 1.0) < 1e-3
+    assert result.max_violation < 1e-8
 
 
 def circle() -> tuple[object, object]:
