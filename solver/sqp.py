@@ -505,6 +505,11 @@ def _penalty_too_small(
     """Whether ``nu`` must grow, and whether the point is a stationary point of the
     infeasibility (no step, whatever the penalty, makes the linearization more
     feasible: the problem is locally infeasible)."""
+    # Some of the synthesis' active rows are linearly dependent, so their multipliers
+    # are not unique and grow with nu (the interior-point method's pick, 0.6 nu); the
+    # rule then raises nu far above the least-squares multipliers (1.3e4 against 200),
+    # yet steering alone went slower there (objective 296.8 against 294.5 after 17
+    # iterations from the same point).
     if float(np.abs(step.d).max(initial=0.0)) < 0.9 * radius and step.largest > 0.5 * nu:
         return True, False
     if step.infeasibility <= options.tolerance_feasibility:
