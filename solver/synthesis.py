@@ -427,15 +427,16 @@ def solve_batch(
                 if taken:
                     status = stops.status(job, _status_name(finish.status))
                     stationarity = finish.stationarity
+            worst = worst_families(cons, job)
             report.append(
                 StageReport(
                     stage=stage,
                     status=status,
                     iterations=int(result.iterations[job]),
                     objective=float(terms.total[job]),
-                    max_violation=max(worst_families(cons, job).values(), default=0.0),
+                    max_violation=max(worst.values(), default=0.0),
                     wall_time=wall,
-                    worst_families=worst_families(cons, job),
+                    worst_families=worst,
                     stationarity=stationarity,
                     sqp_iterations=sqp_iterations,
                 )
