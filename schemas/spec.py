@@ -284,8 +284,8 @@ class SolverOptions(_Model):
     sqp_hessian: Literal["exact", "bfgs"] = Field(
         default="exact",
         description="the SQP's quadratic model: the Lagrangian's Hessian by differences "
-        "of its gradient, made positive definite, or damped BFGS updates from the "
-        "objective's Gauss-Newton Hessian",
+        "of its gradient, made positive definite, at every point, or only at the first "
+        "and damped BFGS updates after it",
     )
 
 

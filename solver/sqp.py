@@ -17,18 +17,18 @@ kept by the ratio of the l1 merit function's actual decrease ``phi = f + nu |c|_
 the model's; a rejected step gets one second-order correction (the same program with
 the constraints' values at ``x + d``, which meets their curvature along ``d``: without
 it the trust region shrank to 2e-4 on the synthesis' stage 2, the Maratos effect), then
-a smaller region. ``B`` is a given positive definite matrix at the start (the synthesis
-gives the objective's Gauss-Newton Hessian), then Powell's damped BFGS update of the
-Lagrangian's Hessian. The penalty ``nu`` grows when the multipliers of a step the
-region does not cut exceed half of it, or when a 1000 times larger penalty would make
-the linearized constraints much more feasible (a steering rule after Byrd, Nocedal and
+a smaller region. ``B`` is the Lagrangian's Hessian made positive definite, anew at
+every point, or Powell's damped BFGS updates of it. The penalty ``nu`` grows when the
+multipliers of a step the region does not cut exceed half of it, or when a 1000 times
+larger penalty would make the linearized constraints much more feasible (a steering rule after Byrd, Nocedal and
 Waltz, 2008).
 
 Why it exists: the augmented Lagrangian's L-BFGS subproblems do the global work well
 (from a motion whose landing needs six times the ankles' torque limits to a feasible
 one) but end far from stationary, because their curvature pairs cannot follow which of
 thousands of inequality rows are active; with the rows linearized, an active set of
-about 90 rows is found at once and the iteration converges as Newton-like methods do.
+about 90 rows is found at once. (On that stage 2 it still does not converge: near
+stationarity 1e-2 its trust region shrinks and progress turns linear; see the README.)
 
 Arrays are NumPy float64: the quadratic programs are dense in ``n`` and solved on one
 point at a time. Each constraint's Jacobian is needed at every iteration, so this suits
@@ -41,6 +41,7 @@ import math
 import time
 from collections.abc import Callable
 from dataclasses import dataclass, field, replace
+from typing import Literal
 
 import clarabel
 import numpy as np
@@ -379,14 +380,17 @@ def sl1qp(
     hessian: np.ndarray | None = None,
     lagrangian_hessian: LagrangianHessian | None = None,
     multipliers: tuple[np.ndarray, np.ndarray] | None = None,
+    hessian_update: Literal["exact", "bfgs"] = "exact",
     callback: Callable[[SQPIterate], None] | None = None,
 ) -> SQPResult:
-    """Minimize from ``x0 (n,)`` within ``lower``, ``upper`` (``(n,)``, may be infinite);
-    ``hessian (n, n)``: the first ``B`` (positive definite; default the identity);
-    ``lagrangian_hessian(x, lam, mu)``: the Lagrangian's Hessian ``(n, n)``, used
-    (:func:`convexified`) instead of the BFGS update: from the start, with
-    ``multipliers`` (estimates ``(m_E,)``, ``(m_I,)`` at ``x0``), else from the second
-    iteration.
+    """Minimize from ``x0 (n,)`` within ``lower``, ``upper`` (``(n,)``, may be infinite).
+
+    The quadratic model: ``hessian (n, n)`` the first ``B`` (positive definite; default
+    the identity); ``lagrangian_hessian(x, lam, mu)``, the Lagrangian's Hessian ``(n,
+    n)``, replaces it (:func:`convexified`) at ``x0`` when ``multipliers`` (estimates
+    ``(m_E,)``, ``(m_I,)`` there) are given, and after every step with
+    ``hessian_update`` "exact"; with "bfgs", or without ``lagrangian_hessian``, the
+    steps update ``B`` by damped BFGS.
     ``ValueError`` for a start outside the bounds or a non-finite first point."""
     options = options or SQPOptions()
     x = np.asarray(x0, dtype=np.float64).copy()
@@ -400,9 +404,10 @@ def sl1qp(
     if not (math.isfinite(lin.fun) and np.isfinite(lin.grad).all()):
         raise ValueError("the objective or its gradient is not finite at x0")
     B = np.eye(n) if hessian is None else np.array(hessian, dtype=np.float64)
-    if lagrangian_hessian is not None and multipliers is not None:
-        active = _active_rows(lin, multipliers[1], options.tolerance_feasibility)
-        B = convexified(lagrangian_hessian(x, *multipliers), active)
+    exact = lagrangian_hessian is not None and hessian_update == "exact"
+    # The multipliers the model's next exact Hessian takes, formed only when a step
+    # follows (a Hessian costs about as much as a linearization).
+    pending = multipliers if lagrangian_hessian is not None else None
     radius, nu = options.initial_radius, options.initial_penalty
     lam, mu = np.zeros_like(lin.c_eq), np.zeros_like(lin.c_ineq)
     status: Status | None = None
@@ -418,6 +423,9 @@ def sl1qp(
         if iterations >= options.max_iterations:
             status = Status.MAX_ITERATIONS
             break
+        if lagrangian_hessian is not None and pending is not None:
+            active = _active_rows(lin, pending[1], options.tolerance_feasibility)
+            B = convexified(lagrangian_hessian(x, *pending), active)
         outcome = _trust_region_step(_Model(lin, B, x, lower, upper), values, radius, nu, options)
         if outcome is None:
             # The region collapsed: no step the model trusts lowers the merit function.
@@ -436,14 +444,14 @@ def sl1qp(
         if not (math.isfinite(new.fun) and np.isfinite(new.grad).all()):
             status = Status.NUMERICAL_ERROR
             break
-        y = _lagrangian_gradient(new, step.lam, step.mu) - _lagrangian_gradient(
-            lin, step.lam, step.mu
-        )
-        if lagrangian_hessian is None:
-            B = damped_bfgs(B, step.d, y)
+        if exact:
+            pending = (step.lam, step.mu)
         else:
-            active = _active_rows(new, step.mu, options.tolerance_feasibility)
-            B = convexified(lagrangian_hessian(x + step.d, step.lam, step.mu), active)
+            pending = None
+            y = _lagrangian_gradient(new, step.lam, step.mu) - _lagrangian_gradient(
+                lin, step.lam, step.mu
+            )
+            B = damped_bfgs(B, step.d, y)
         x, lin, lam, mu = x + step.d, new, step.lam, step.mu
         measures = _measures(x, lin, lam, mu, lower, upper)
         if callback is not None:

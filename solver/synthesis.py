@@ -54,7 +54,7 @@ from solver.problem import (
     upper_bounds,
     with_times,
 )
-from solver.sqp import SQPIterate, SQPOptions, SQPResult, convexified, sl1qp
+from solver.sqp import SQPIterate, SQPOptions, SQPResult, sl1qp
 from solver.stage import StageEvaluator, StageLinearization
 from solver.timing import nominal_times
 
@@ -567,7 +567,6 @@ def finish_stage(
     linearization = StageLinearization(problem, stage, scale, f_scale)
     z = np.clip((x / scale).detach().numpy(), linearization.lower, linearization.upper)
     lam, mu = (m.detach().numpy() * f_scale for m in multipliers)
-    exact = problem.spec.solver.sqp_hessian == "exact"
     return sl1qp(
         linearization.linearize,
         linearization.values,
@@ -575,9 +574,9 @@ def finish_stage(
         linearization.lower,
         linearization.upper,
         options,
-        hessian=None if exact else convexified(linearization.lagrangian_hessian(z, lam, mu)),
-        lagrangian_hessian=linearization.lagrangian_hessian if exact else None,
+        lagrangian_hessian=linearization.lagrangian_hessian,
         multipliers=(lam, mu),
+        hessian_update=problem.spec.solver.sqp_hessian,
         callback=callback,
     )
 
