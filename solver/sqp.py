@@ -20,8 +20,8 @@ it the trust region shrank to 2e-4 on the synthesis' stage 2, the Maratos effect
 a smaller region. ``B`` is the Lagrangian's Hessian made positive definite, anew at
 every point, or Powell's damped BFGS updates of it. The penalty ``nu`` grows when the
 multipliers of a step the region does not cut exceed half of it, or when a 1000 times
-larger penalty would make the linearized constraints much more feasible (a steering rule after Byrd, Nocedal and
-Waltz, 2008).
+larger penalty would make the linearized constraints much more feasible (a steering
+rule after Byrd, Nocedal and Waltz, 2008).
 
 Why it exists: the augmented Lagrangian's L-BFGS subproblems do the global work well
 (from a motion whose landing needs six times the ankles' torque limits to a feasible
