@@ -12,7 +12,7 @@ each iteration linearizes every constraint and solves the elastic quadratic prog
 
 (R. Fletcher, *Practical Methods of Optimization*, 2nd ed., Wiley 1987, Section 14.5;
 J. Nocedal and S. Wright, *Numerical Optimization*, 2nd ed., Springer 2006, Section
-18.5), which always has a solution, by Clarabel's interior-point method. The step is
+18.5), which always has a solution, by PIQP's dense interior-point method. The step is
 kept by the ratio of the l1 merit function's actual decrease ``phi = f + nu |c|_1`` to
 the model's; a rejected step gets one second-order correction (the same program with
 the constraints' values at ``x + d``, which meets their curvature along ``d``: without
@@ -43,9 +43,8 @@ from collections.abc import Callable
 from dataclasses import dataclass, field, replace
 from typing import Literal
 
-import clarabel
 import numpy as np
-import scipy.sparse as sp
+import piqp
 import torch
 from torch import Tensor
 
@@ -91,6 +90,8 @@ Values = Callable[[np.ndarray], tuple[float, np.ndarray, np.ndarray]]
 LagrangianHessian = Callable[[np.ndarray, np.ndarray, np.ndarray], np.ndarray]
 # Eigenvalues of a convexified Hessian are at least this fraction of the largest.
 EIGENVALUE_FLOOR = 1e-8
+# A linearized row within this of zero at a step is active there.
+ACTIVE_TOLERANCE = 1e-7
 
 
 @dataclass(frozen=True)
@@ -131,7 +132,8 @@ class SQPOptions:
 @dataclass(frozen=True)
 class SQPIterate:
     """One iteration, as given to the callback: the linearizations so far, ``f``, the
-    largest violation, the stationarity, the step's ``|d|_inf``, the trust radius."""
+    largest violation, the stationarity, the step's ``|d|_inf``, the trust radius and
+    the penalty ``nu``."""
 
     iteration: int
     objective: float
@@ -139,6 +141,7 @@ class SQPIterate:
     stationarity: float
     step: float
     radius: float
+    penalty: float
 
 
 @dataclass(frozen=True)
@@ -165,8 +168,9 @@ class SQPResult:
 @dataclass(frozen=True)
 class _Step:
     """A solved program: the step ``d (n,)``, multipliers ``lam (m_E,)``, ``mu (m_I,)``,
-    the model's predicted decrease of the merit function, the largest multiplier of a
-    row the step meets and the linearized l1 infeasibility at ``d``."""
+    the model's predicted decrease of the merit function, the largest least-squares
+    multiplier of the rows the step meets and the linearized l1 infeasibility at
+    ``d``."""
 
     d: np.ndarray
     lam: np.ndarray
@@ -189,6 +193,23 @@ def complementarity(c_ineq: np.ndarray, mu: np.ndarray) -> float:
     return float(np.abs(np.minimum(-c_ineq, mu)).max(initial=0.0))
 
 
+@dataclass(frozen=True)
+class _Program:
+    """PIQP's dense ``min v^T P v / 2 + c^T v, G v <= h, lower <= v <= upper`` for the
+    elastic program over ``v = (d, t)``: one elastic ``t >= 0`` per equality row and per
+    inequality row ``violated`` at ``d = 0``; the rows ``met`` there stay hard (``d = 0``
+    meets them, so the program is feasible)."""
+
+    P: np.ndarray
+    c: np.ndarray
+    G: np.ndarray
+    h: np.ndarray
+    lower: np.ndarray
+    upper: np.ndarray
+    violated: np.ndarray
+    met: np.ndarray
+
+
 def _program(
     lin: Linearization,
     B: np.ndarray,
@@ -196,42 +217,56 @@ def _program(
     step_lo: np.ndarray,
     step_hi: np.ndarray,
     nu: float,
-) -> tuple[sp.csc_matrix, np.ndarray, sp.csc_matrix, np.ndarray, np.ndarray, np.ndarray]:
-    """Clarabel's ``min x^T P x / 2 + q^T x, A x + s = b, s >= 0`` for the elastic
-    program over ``(d, t)``: one elastic ``t`` per equality row and per inequality row
-    violated at ``d = 0`` (the rows met there stay hard: ``d = 0`` meets them, so the
-    program is feasible). Returns it with the violated and the met rows' indices."""
+) -> _Program:
+    """The elastic program of the inequality ``rows`` (indices) and every equality row,
+    within the step's bounds ``(n,)``."""
     n = lin.grad.shape[0]
     violated, met = rows[lin.c_ineq[rows] > 0], rows[lin.c_ineq[rows] <= 0]
-    m_e, m_v, m_m = lin.c_eq.shape[0], violated.shape[0], met.shape[0]
+    m_e, m_v = lin.c_eq.shape[0], violated.shape[0]
     m_t = m_e + m_v
-    eye_e, eye_v, eye_n = sp.identity(m_e), sp.identity(m_v), sp.identity(n)
-    A = sp.vstack(
-        [
-            sp.hstack([sp.csc_matrix(lin.j_eq), -eye_e, sp.csc_matrix((m_e, m_v))]),
-            sp.hstack([sp.csc_matrix(-lin.j_eq), -eye_e, sp.csc_matrix((m_e, m_v))]),
-            sp.hstack([sp.csc_matrix(lin.j_ineq[violated]), sp.csc_matrix((m_v, m_e)), -eye_v]),
-            sp.hstack([sp.csc_matrix(lin.j_ineq[met]), sp.csc_matrix((m_m, m_t))]),
-            sp.hstack([sp.csc_matrix((m_t, n)), -sp.identity(m_t)]),
-            sp.hstack([eye_n, sp.csc_matrix((n, m_t))]),
-            sp.hstack([-eye_n, sp.csc_matrix((n, m_t))]),
-        ],
-        format="csc",
+    P = np.zeros((n + m_t, n + m_t))
+    P[:n, :n] = B
+    G = np.zeros((2 * m_e + m_v + met.shape[0], n + m_t))
+    # |c_E + J_E d| <= t_E as two rows, c_I + J_I d <= t_I on the violated rows.
+    G[:m_e, :n], G[m_e : 2 * m_e, :n] = lin.j_eq, -lin.j_eq
+    G[:m_e, n : n + m_e] = G[m_e : 2 * m_e, n : n + m_e] = -np.eye(m_e)
+    G[2 * m_e : 2 * m_e + m_v, :n] = lin.j_ineq[violated]
+    G[2 * m_e : 2 * m_e + m_v, n + m_e :] = -np.eye(m_v)
+    G[2 * m_e + m_v :, :n] = lin.j_ineq[met]
+    h = np.concatenate([-lin.c_eq, lin.c_eq, -lin.c_ineq[violated], -lin.c_ineq[met]])
+    return _Program(
+        P,
+        np.concatenate([lin.grad, np.full(m_t, nu)]),
+        G,
+        h,
+        np.concatenate([step_lo, np.zeros(m_t)]),
+        np.concatenate([step_hi, np.full(m_t, np.inf)]),
+        violated,
+        met,
     )
-    b = np.concatenate(
-        [
-            -lin.c_eq,
-            lin.c_eq,
-            -lin.c_ineq[violated],
-            -lin.c_ineq[met],
-            np.zeros(m_t),
-            step_hi,
-            -step_lo,
-        ]
+
+
+def _solved(program: _Program) -> tuple[np.ndarray, np.ndarray]:
+    """The program's solution ``v`` and the multipliers of its rows ``G v <= h``, by
+    PIQP's dense interior-point method. Its dense factorizations suit the synthesis'
+    programs (224 unknowns, up to 8000 rows, every row dense in the unknowns): 1.4 s
+    where Clarabel's sparse ones took 8.5 s to the same solution."""
+    solver = piqp.DenseSolver()
+    # Tighter than the default 1e-8: the multipliers decide convergence at 1e-8.
+    solver.settings.eps_abs, solver.settings.eps_rel = 1e-10, 1e-11
+    solver.setup(
+        program.P,
+        program.c,
+        None,
+        None,
+        program.G,
+        np.full(program.h.shape[0], -np.inf),
+        program.h,
+        program.lower,
+        program.upper,
     )
-    P = sp.block_diag([sp.csc_matrix(np.triu(B)), sp.csc_matrix((m_t, m_t))], format="csc")
-    q = np.concatenate([lin.grad, np.full(m_t, nu)])
-    return P, q, A, b, violated, met
+    solver.solve()
+    return np.asarray(solver.result.x), np.asarray(solver.result.z_u)
 
 
 @dataclass(frozen=True)
@@ -255,17 +290,10 @@ def _solve_program(model: _Model, radius: float, nu: float) -> _Step:
     rows = np.nonzero(lin.c_ineq + reach >= 0)[0]
     step_lo = np.minimum(np.maximum(lower - x, -radius), 0.0)
     step_hi = np.maximum(np.minimum(upper - x, radius), 0.0)
-    P, q, A, b, violated, met = _program(lin, B, rows, step_lo, step_hi, nu)
-    settings = clarabel.DefaultSettings()
-    settings.verbose = False
-    # Tighter than Clarabel's 1e-8: the multipliers decide convergence at 1e-8.
-    settings.tol_gap_abs = settings.tol_gap_rel = settings.tol_feas = 1e-11
-    settings.tol_ktratio = 1e-9
-    solution = clarabel.DefaultSolver(
-        P, q, A, b, [clarabel.NonnegativeConeT(A.shape[0])], settings
-    ).solve()
-    d = np.clip(np.asarray(solution.x)[:n], step_lo, step_hi)
-    y = np.asarray(solution.z)
+    program = _program(lin, B, rows, step_lo, step_hi, nu)
+    v, y = _solved(program)
+    violated, met = program.violated, program.met
+    d = np.clip(v[:n], step_lo, step_hi)
     m_e, m_v = lin.c_eq.shape[0], violated.shape[0]
     lam = y[:m_e] - y[m_e : 2 * m_e]
     mu = np.zeros_like(lin.c_ineq)
@@ -276,15 +304,50 @@ def _solve_program(model: _Model, radius: float, nu: float) -> _Step:
     infeasibility = l1_infeasibility(linear_eq, linear_in)
     at_step = float(lin.grad @ d + 0.5 * d @ B @ d) + nu * infeasibility
     predicted = nu * l1_infeasibility(lin.c_eq, lin.c_ineq) - at_step
-    # A row at its elastic bound (multiplier nu) is not met: its multiplier says
-    # nothing about the penalty the problem needs.
-    met_e = np.abs(linear_eq) < 1e-7
-    met_v = lin.c_ineq[violated] + lin.j_ineq[violated] @ d < 1e-7
-    elastic = np.concatenate([np.abs(lam)[met_e], mu[violated][met_v]])
-    largest = max(
-        float(elastic[elastic < 0.9 * nu].max(initial=0.0)), float(mu[met].max(initial=0.0))
-    )
+    largest = _largest_least_squares_multiplier(model, d, rows, step_lo, step_hi, nu)
     return _Step(d, lam, mu, predicted, largest, infeasibility)
+
+
+def _largest_least_squares_multiplier(
+    model: _Model,
+    d: np.ndarray,
+    rows: np.ndarray,
+    step_lo: np.ndarray,
+    step_hi: np.ndarray,
+    nu: float,
+) -> float:
+    """The largest magnitude of the minimum-norm multipliers that make the program's
+    Lagrangian stationary at ``d (n,)`` over the unknowns off their bounds: the rows the
+    step meets within ``ACTIVE_TOLERANCE`` enter as unknowns, the rows it leaves
+    violated with their elastic multiplier ``nu``.
+
+    Why not the program's own multipliers: where active rows are linearly dependent
+    (the synthesis' COP, friction and torque rows at a landing) their multipliers are
+    not unique, and the interior-point method returns the centre of the set they span,
+    which grows with ``nu`` (0.6 ``nu``). The penalty rule fed by them raised ``nu`` to
+    1.3e4 against least-squares multipliers below 200, and the merit's ``nu |c|_1``
+    on rows violated by 1e-7 at a trial point then rejected steps the model predicted
+    well."""
+    lin = model.lin
+    linear_eq = lin.c_eq + lin.j_eq @ d
+    linear_in = lin.c_ineq[rows] + lin.j_ineq[rows] @ d
+    unmet_eq = np.abs(linear_eq) > ACTIVE_TOLERANCE
+    unmet_in = linear_in > ACTIVE_TOLERANCE
+    gradient = (
+        lin.grad
+        + model.B @ d
+        + nu * (lin.j_eq[unmet_eq].T @ np.sign(linear_eq[unmet_eq]))
+        + nu * lin.j_ineq[rows[unmet_in]].sum(0)
+    )
+    active = np.vstack(
+        [lin.j_eq[~unmet_eq], lin.j_ineq[rows[np.abs(linear_in) <= ACTIVE_TOLERANCE]]]
+    )
+    slack = 1e-9 * np.maximum(1.0, np.abs(d))
+    free = (d > step_lo + slack) & (d < step_hi - slack)
+    if active.shape[0] == 0 or not free.any():
+        return 0.0
+    y = np.linalg.lstsq(active[:, free].T, -gradient[free], rcond=None)[0]
+    return float(np.abs(y).max(initial=0.0))
 
 
 def damped_bfgs(B: np.ndarray, s: np.ndarray, y: np.ndarray) -> np.ndarray:
@@ -463,6 +526,7 @@ def sl1qp(
                     measures[1],
                     float(np.abs(step.d).max(initial=0.0)),
                     radius,
+                    nu,
                 )
             )
     return SQPResult(
@@ -513,11 +577,8 @@ def _penalty_too_small(
     """Whether ``nu`` must grow, and whether the point is a stationary point of the
     infeasibility (no step, whatever the penalty, makes the linearization more
     feasible: the problem is locally infeasible)."""
-    # Some of the synthesis' active rows are linearly dependent, so their multipliers
-    # are not unique and grow with nu (the interior-point method's pick, 0.6 nu); the
-    # rule then raises nu far above the least-squares multipliers (1.3e4 against 200),
-    # yet steering alone went slower there (objective 296.8 against 294.5 after 17
-    # iterations from the same point).
+    # Steering alone went slower on the synthesis' stage 2 than with this multiplier
+    # rule beside it (objective 296.8 against 294.5 after 17 iterations).
     if float(np.abs(step.d).max(initial=0.0)) < 0.9 * radius and step.largest > 0.5 * nu:
         return True, False
     if step.infeasibility <= options.tolerance_feasibility:
@@ -538,7 +599,8 @@ def _trust_region_step(
     model: _Model, values: Values, radius: float, nu: float, options: SQPOptions
 ) -> tuple[_Step, float, float, bool] | None:
     """An accepted step with the next radius and penalty, and whether the point is
-    locally infeasible; None when the region shrank to nothing."""
+    locally infeasible; None when the region shrank to nothing or no step lowers the
+    merit function."""
     lin, x = model.lin, model.x
     while radius > 1e-12 * max(1.0, float(np.abs(x).max(initial=0.0))):
         step = _solve_program(model, radius, nu)
@@ -551,7 +613,13 @@ def _trust_region_step(
         phi = lin.fun + nu * l1_infeasibility(lin.c_eq, lin.c_ineq)
         length = float(np.abs(step.d).max(initial=0.0))
         if step.predicted <= 1e-14 * max(1.0, abs(phi)):
-            return step, radius, nu, False  # the model sees nothing left to gain
+            # The model sees nothing left to gain: keep the step only if it does not
+            # raise the merit function beyond rounding (a program solved inexactly, at a penalty of
+            # 1e10, once took HS 13 from f = 1 + 3e-7 to 1.96).
+            f, c_eq_d, c_in_d = values(x + step.d)
+            if f + nu * l1_infeasibility(c_eq_d, c_in_d) <= phi + 1e-12 * max(1.0, abs(phi)):
+                return step, radius, nu, False
+            return None
         ratio, c_eq_d, c_in_d = _ratio(values, x, step.d, step.predicted, phi, nu)
         if ratio < ACCEPT and np.isfinite(c_eq_d).all() and np.isfinite(c_in_d).all():
             shifted = replace(model, lin=lin.shifted(c_eq_d, c_in_d, step.d))

@@ -114,6 +114,24 @@ def test_an_infeasible_problem_ends_infeasible() -> None:
     assert result.max_violation == pytest.approx(1.0, abs=1e-6)
 
 
+def test_dependent_active_rows_keep_the_penalty_near_the_least_squares_multipliers() -> None:
+    """An equality written as two opposite inequalities, ``x1 + x2 >= 1`` and ``x1 + x2
+    <= 1``, with ``min x1^2 + x2^2`` (multiplier 1 at the optimum ``(1/2, 1/2)``): the
+    rows' multipliers ``y1 - y2 = 1`` are not unique, and any pair with both large
+    solves the program. The penalty follows the minimum-norm pair (1/2 each), not the
+    pair the program's interior-point method returns."""
+    linearize, values = linearization_of(
+        lambda x: (x * x).sum(-1),
+        ineq=lambda x: torch.stack([1.0 - x.sum(-1), x.sum(-1) - 1.0], -1),
+    )
+    bound = np.full(2, 10.0)
+    options = SQPOptions(initial_penalty=1.0, initial_radius=10.0)
+    result = sl1qp(linearize, values, np.array([-2.0, 0.5]), -bound, bound, options)
+    assert result.status is Status.CONVERGED
+    assert np.allclose(result.x, [0.5, 0.5], atol=1e-8)
+    assert result.penalty <= 2.0
+
+
 def test_bounds_hold_and_a_bound_constrained_optimum_is_found() -> None:
     linearize, values = linearization_of(lambda x: ((x - 3.0) ** 2).sum(-1))
     lower, upper = np.array([-1.0, -1.0]), np.array([1.0, 5.0])
