@@ -271,10 +271,10 @@ class SolverOptions(_Model):
         default=60,
         ge=0,
         le=1000,
-        description="iterations of the SQP finish of the last stage where the augmented "
+        description="iterations of the SQP finish of each stage where the augmented "
         "Lagrangian ends at its iteration limit within sqp_start_violation (solver.sqp: "
-        "each one linearizes every constraint, 20-40 s for a 2 s jump; within the job's "
-        "time limit); 0 turns it off",
+        "each one linearizes every constraint, about 25 s for a 2 s jump; within the "
+        "job's time limit); 0 turns it off",
     )
     sqp_start_violation: float = Field(
         default=0.05,

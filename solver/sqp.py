@@ -400,13 +400,12 @@ def convexified(
 
 def _active_rows(lin: Linearization, mu: np.ndarray, tolerance: float) -> np.ndarray:
     """``(k, n)`` Jacobian rows of the equality constraints and of the inequalities
-    with a positive multiplier or within ``tolerance`` of active."""
+    with a positive multiplier (without any, those within ``tolerance`` of active).
+
+    Only the rows the multipliers hold: a row near active but free to move, stiffened
+    by ``sigma``, shortens the step along it."""
     largest = float(mu.max(initial=0.0))
-    active = (
-        (mu > 1e-8 * largest) | (np.abs(lin.c_ineq) <= tolerance)
-        if largest > 0
-        else (np.abs(lin.c_ineq) <= tolerance)
-    )
+    active = mu > 1e-6 * largest if largest > 0 else np.abs(lin.c_ineq) <= tolerance
     rows: np.ndarray = np.vstack([lin.j_eq, lin.j_ineq[active]])
     return rows
 

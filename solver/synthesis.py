@@ -405,13 +405,9 @@ def solve_batch(
         )
         warm = result.warm_start()
         x = result.x.detach().clone()
-        # The finish serves the motion delivered: the last stage's (stage 1 is only
-        # stage 2's start, and its finish would take stage 2's time).
-        finishes = (
-            _finish_stage(problems, stage, result, x, scale, stops, on_progress)
-            if stage == stages[-1]
-            else {}
-        )
+        # Every stage: on the 2 s jump, stage 1's finish converged in 2 iterations (26 s)
+        # from the end of its 3000 augmented-Lagrangian iterations (stationarity 1.6e-4).
+        finishes = _finish_stage(problems, stage, result, x, scale, stops, on_progress)
         wall = time.perf_counter() - started
         with torch.no_grad():
             _, _, terms, cons = StageEvaluator(stack, stage).evaluate(x)
