@@ -272,13 +272,45 @@ def _solved(program: _Program) -> tuple[np.ndarray, np.ndarray]:
 @dataclass(frozen=True)
 class _Model:
     """The quadratic model at the current point ``x (n,)``: its linearization, ``B (n,
-    n)`` and the bounds ``(n,)``."""
+    n)`` and the bounds ``(n,)``; where ``B = H + sigma A^T A`` (:func:`convexified`),
+    ``sigma`` and which rows make ``A``: every equality, the inequalities ``held
+    (m_I,)`` and the unknowns ``on_bound (n,)``."""
 
     lin: Linearization
     B: np.ndarray
     x: np.ndarray
     lower: np.ndarray
     upper: np.ndarray
+    sigma: float = 0.0
+    held: np.ndarray | None = None
+    on_bound: np.ndarray | None = None
+
+    def hessian_times(self, d: np.ndarray) -> np.ndarray:
+        """``H d``: ``B d`` without ``sigma A^T A d``."""
+        product: np.ndarray = self.B @ d
+        if self.sigma > 0 and self.held is not None and self.on_bound is not None:
+            j_eq, j_held = self.lin.j_eq, self.lin.j_ineq[self.held]
+            product = product - self.sigma * (
+                j_eq.T @ (j_eq @ d) + j_held.T @ (j_held @ d) + np.where(self.on_bound, d, 0.0)
+            )
+        return product
+
+    def multipliers(
+        self, lam: np.ndarray, mu: np.ndarray, d: np.ndarray
+    ) -> tuple[np.ndarray, np.ndarray]:
+        """The Lagrangian's multipliers from the program's ``lam``, ``mu`` at ``d``: the
+        program's stationarity ``g + B d + J^T y = 0`` is the Lagrangian's ``g + H d +
+        J^T (y + sigma A d) = 0``. (Uncorrected, the stationarity measured with them
+        jumped to 40-50 wherever the steps met rows violated by 1e-7, whose ``A d``
+        times ``sigma`` of 1e5 moved the multipliers.) A held row the step leaves
+        (``y + sigma A d < 0``) gets 0."""
+        if self.sigma <= 0 or self.held is None:
+            return lam, mu
+        mu = mu.copy()
+        mu[self.held] = np.maximum(
+            mu[self.held] + self.sigma * (self.lin.j_ineq[self.held] @ d), 0.0
+        )
+        return lam + self.sigma * (self.lin.j_eq @ d), mu
 
 
 def _solve_program(model: _Model, radius: float, nu: float) -> _Step:
@@ -299,6 +331,7 @@ def _solve_program(model: _Model, radius: float, nu: float) -> _Step:
     mu = np.zeros_like(lin.c_ineq)
     mu[violated] = y[2 * m_e : 2 * m_e + m_v]
     mu[met] = y[2 * m_e + m_v : 2 * m_e + m_v + met.shape[0]]
+    lam, mu = model.multipliers(lam, mu, d)
     linear_eq = lin.c_eq + lin.j_eq @ d
     linear_in = lin.c_ineq[rows] + lin.j_ineq[rows] @ d
     infeasibility = l1_infeasibility(linear_eq, linear_in)
@@ -335,7 +368,7 @@ def _largest_least_squares_multiplier(
     unmet_in = linear_in > ACTIVE_TOLERANCE
     gradient = (
         lin.grad
-        + model.B @ d
+        + model.hessian_times(d)
         + nu * (lin.j_eq[unmet_eq].T @ np.sign(linear_eq[unmet_eq]))
         + nu * lin.j_ineq[rows[unmet_in]].sum(0)
     )
@@ -346,7 +379,9 @@ def _largest_least_squares_multiplier(
     free = (d > step_lo + slack) & (d < step_hi - slack)
     if active.shape[0] == 0 or not free.any():
         return 0.0
-    y = np.linalg.lstsq(active[:, free].T, -gradient[free], rcond=None)[0]
+    # Directions of nearly dependent rows (singular values below 1e-6 of the largest)
+    # are left out: their multipliers are not determined and reached 7e4 on stage 2.
+    y = np.linalg.lstsq(active[:, free].T, -gradient[free], rcond=1e-6)[0]
     return float(np.abs(y).max(initial=0.0))
 
 
@@ -368,12 +403,14 @@ def damped_bfgs(B: np.ndarray, s: np.ndarray, y: np.ndarray) -> np.ndarray:
 
 def convexified(
     H: np.ndarray, active: np.ndarray | None = None, floor: float = EIGENVALUE_FLOOR
-) -> np.ndarray:
-    """A positive definite stand-in for the symmetric Lagrangian Hessian ``H (n, n)``.
+) -> tuple[np.ndarray, float]:
+    """A positive definite stand-in for the symmetric Lagrangian Hessian ``H (n, n)``,
+    and the ``sigma`` it adds (0 where it is not ``H + sigma active^T active``).
 
     With the active constraints' Jacobian ``active (k, n)``: ``H + sigma active^T
     active`` for the smallest ``sigma`` (in powers of ten from ``|H| / |A^T A|``) that
-    makes it positive definite. Where the Hessian is positive definite on the active
+    makes it positive definite: its smallest eigenvalue above ``floor`` times the
+    largest magnitude of ``H``'s. Where the Hessian is positive definite on the active
     constraints' tangent space (a strict local minimum), that adds curvature only
     across it, where the linearized constraints fix the step anyway, and keeps the
     Newton step along it (as the augmented Lagrangian's Hessian does). Otherwise, or
@@ -381,33 +418,50 @@ def convexified(
     ``floor`` times the largest (a modified Newton step, Nocedal & Wright Section 3.4).
     Flipping the sign of negative eigenvalues alone stalled the synthesis' stage 2
     at stationarity 5e-3: across the constraints the true Hessian has 20 negative
-    eigenvalues there, and flipping them also stiffened the directions along them."""
+    eigenvalues there, and flipping them also stiffened the directions along them.
+    (Measured against ``B``'s own largest eigenvalue, which grows with ``sigma``, the
+    test failed at every ``sigma`` on that stage 2, even where the tangent space's
+    Hessian was positive definite, and the steps converged only linearly.)"""
     H = 0.5 * (H + H.T)
-    if active is not None and active.shape[0]:
-        gram = active.T @ active
-        base = float(np.abs(H).max(initial=0.0)) / max(float(np.abs(gram).max()), 1e-300)
-        for power in range(9):
-            B: np.ndarray = H + base * 10.0**power * gram
-            w = np.linalg.eigvalsh(B)
-            if w[0] > floor * abs(w[-1]):
-                return B
     w, V = np.linalg.eigh(H)
     top = float(np.abs(w).max(initial=0.0))
+    if active is not None and active.shape[0] and top > 0:
+        gram = active.T @ active
+        base = top / max(float(np.abs(gram).max()), 1e-300)
+        for power in range(9):
+            sigma = base * 10.0**power
+            B: np.ndarray = H + sigma * gram
+            if np.linalg.eigvalsh(B)[0] > floor * top:
+                return B, sigma
     magnitudes = np.maximum(np.abs(w), floor * top if top > 0 else 1.0)
     result: np.ndarray = (V * magnitudes) @ V.T
-    return result
+    return result, 0.0
 
 
-def _active_rows(lin: Linearization, mu: np.ndarray, tolerance: float) -> np.ndarray:
-    """``(k, n)`` Jacobian rows of the equality constraints and of the inequalities
-    with a positive multiplier (without any, those within ``tolerance`` of active).
+def _active_rows(
+    lin: Linearization,
+    mu: np.ndarray,
+    tolerance: float,
+    x: np.ndarray,
+    lower: np.ndarray,
+    upper: np.ndarray,
+) -> tuple[np.ndarray, np.ndarray]:
+    """Which inequalities ``(m_I,)`` have a positive multiplier (without any, which are
+    within ``tolerance`` of active) and which unknowns ``x (n,)`` are on a bound: with
+    the equalities, the rows :func:`convexified` stiffens.
 
     Only the rows the multipliers hold: a row near active but free to move, stiffened
-    by ``sigma``, shortens the step along it."""
+    by ``sigma``, shortens the step along it. The bounds count: on the synthesis' stage
+    2 near its end the Hessian had a negative eigenvalue (-0.3) on the tangent space of
+    the constraints alone, along 13 unknowns at their bounds, and none (smallest 0.019)
+    with those unknowns fixed."""
     largest = float(mu.max(initial=0.0))
-    active = mu > 1e-6 * largest if largest > 0 else np.abs(lin.c_ineq) <= tolerance
-    rows: np.ndarray = np.vstack([lin.j_eq, lin.j_ineq[active]])
-    return rows
+    held = mu > 1e-6 * largest if largest > 0 else np.abs(lin.c_ineq) <= tolerance
+    with np.errstate(invalid="ignore"):  # infinite bounds compare False
+        on_bound = (x - lower <= 1e-10 * (1.0 + np.abs(x))) | (
+            upper - x <= 1e-10 * (1.0 + np.abs(x))
+        )
+    return held, on_bound
 
 
 def _lagrangian_gradient(lin: Linearization, lam: np.ndarray, mu: np.ndarray) -> np.ndarray:
@@ -486,9 +540,15 @@ def sl1qp(
             status = Status.MAX_ITERATIONS
             break
         if lagrangian_hessian is not None and pending is not None:
-            active = _active_rows(lin, pending[1], options.tolerance_feasibility)
-            B = convexified(lagrangian_hessian(x, *pending), active)
-        outcome = _trust_region_step(_Model(lin, B, x, lower, upper), values, radius, nu, options)
+            held, on_bound = _active_rows(
+                lin, pending[1], options.tolerance_feasibility, x, lower, upper
+            )
+            active = np.vstack([lin.j_eq, lin.j_ineq[held], np.eye(n)[on_bound]])
+            B, sigma = convexified(lagrangian_hessian(x, *pending), active)
+            model = _Model(lin, B, x, lower, upper, sigma, held, on_bound)
+        else:
+            model = _Model(lin, B, x, lower, upper)
+        outcome = _trust_region_step(model, values, radius, nu, options)
         if outcome is None:
             # The region collapsed: no step the model trusts lowers the merit function.
             status = (
@@ -621,19 +681,56 @@ def _trust_region_step(
             return None
         ratio, c_eq_d, c_in_d = _ratio(values, x, step.d, step.predicted, phi, nu)
         if ratio < ACCEPT and np.isfinite(c_eq_d).all() and np.isfinite(c_in_d).all():
-            shifted = replace(model, lin=lin.shifted(c_eq_d, c_in_d, step.d))
-            corrected = _solve_program(shifted, radius, nu)
-            # Judged against the first program's model: the correction only moves the
-            # step onto the constraints' curvature.
-            corrected_ratio = _ratio(values, x, corrected.d, step.predicted, phi, nu)[0]
-            if corrected_ratio >= ACCEPT:
-                step, ratio = replace(corrected, predicted=step.predicted), corrected_ratio
+            # Two second-order corrections, each judged against the first program's
+            # model (they only move the step onto the constraints' curvature): the
+            # least-squares projection back onto the rows the step holds, then the
+            # program again with the constraints' values at the trial point.
+            projected = _projected_step(model, step.d, c_eq_d, c_in_d)
+            projected_ratio = _ratio(values, x, projected, step.predicted, phi, nu)[0]
+            if projected_ratio >= ACCEPT:
+                step, ratio = replace(step, d=projected), projected_ratio
+            else:
+                shifted = replace(model, lin=lin.shifted(c_eq_d, c_in_d, step.d))
+                corrected = _solve_program(shifted, radius, nu)
+                corrected_ratio = _ratio(values, x, corrected.d, step.predicted, phi, nu)[0]
+                if corrected_ratio >= ACCEPT:
+                    step, ratio = replace(corrected, predicted=step.predicted), corrected_ratio
         if ratio >= ACCEPT:
             if ratio > GROW and length >= 0.9 * radius:
                 radius = min(2.0 * radius, options.max_radius)
             return step, radius, nu, False
         radius = 0.25 * length
     return None
+
+
+def _projected_step(
+    model: _Model, d: np.ndarray, c_eq_d: np.ndarray, c_in_d: np.ndarray
+) -> np.ndarray:
+    """``d (n,)`` plus the minimum-norm correction that brings the rows the step holds
+    (the equalities, the inequalities active in the linearization at ``d``) and those it
+    violates back to zero to first order, ``c(x + d) + J s = 0`` (Nocedal & Wright,
+    Section 15.5), over the unknowns off their bounds, within the bounds.
+
+    Why besides the program's correction: near the end of the synthesis' stage 2 the
+    trial steps violated 17-35 rows by up to 1e-6 through their curvature, and the
+    program solved again moved the step elsewhere along its many dependent rows,
+    violating others (7 rows, up to 4e-6); the steps were rejected down to a region of
+    1.2e-4."""
+    lin = model.lin
+    held = (lin.c_ineq + lin.j_ineq @ d >= -ACTIVE_TOLERANCE) | (c_in_d > 0)
+    rows = np.vstack([lin.j_eq, lin.j_ineq[held]])
+    target = -np.concatenate([c_eq_d, np.maximum(c_in_d[held], 0.0)])
+    point = model.x + d
+    with np.errstate(invalid="ignore"):  # infinite bounds compare False
+        free = (point - model.lower > 1e-10 * (1.0 + np.abs(point))) & (
+            model.upper - point > 1e-10 * (1.0 + np.abs(point))
+        )
+    if rows.shape[0] == 0 or not free.any():
+        return d
+    correction = np.zeros_like(d)
+    correction[free] = np.linalg.lstsq(rows[:, free], target, rcond=1e-6)[0]
+    moved: np.ndarray = np.clip(point + correction, model.lower, model.upper) - model.x
+    return moved
 
 
 def _ratio(

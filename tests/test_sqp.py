@@ -5,6 +5,7 @@ limits, bad input."""
 from __future__ import annotations
 
 import math
+from collections.abc import Callable
 
 import numpy as np
 import pytest
@@ -19,16 +20,45 @@ from tests.test_optimizer import reference_solutions_of
 REGULAR = [name for name in PROBLEMS if name != "hs13"]
 
 
-def solve(problem: HSProblem, **options: object) -> SQPResult:
+def solve(problem: HSProblem, exact: bool = False, **options: object) -> SQPResult:
+    """``exact``: the quadratic model from the Lagrangian's Hessian by autograd, made
+    positive definite at every point, instead of BFGS updates."""
     linearize, values = linearization_of(problem.fun, problem.eq, problem.ineq)
     lower, upper = np.array(problem.lower), np.array(problem.upper)
     x0 = np.clip(np.array(problem.x0), lower, upper)
-    return sl1qp(linearize, values, x0, lower, upper, SQPOptions(**options))  # type: ignore[arg-type]
+    return sl1qp(
+        linearize,
+        values,
+        x0,
+        lower,
+        upper,
+        SQPOptions(**options),  # type: ignore[arg-type]
+        lagrangian_hessian=lagrangian_hessian_of(problem) if exact else None,
+    )
 
 
+def lagrangian_hessian_of(
+    problem: HSProblem,
+) -> Callable[[np.ndarray, np.ndarray, np.ndarray], np.ndarray]:
+    def hessian(x: np.ndarray, lam: np.ndarray, mu: np.ndarray) -> np.ndarray:
+        def lagrangian(point: Tensor) -> Tensor:
+            value = problem.fun(point[None])[0]
+            if problem.eq is not None:
+                value = value + problem.eq(point[None])[0] @ torch.from_numpy(lam)
+            if problem.ineq is not None:
+                value = value + problem.ineq(point[None])[0] @ torch.from_numpy(mu)
+            return value
+
+        H: Tensor = torch.autograd.functional.hessian(lagrangian, torch.from_numpy(x))  # type: ignore[no-untyped-call]
+        return H.numpy()
+
+    return hessian
+
+
+@pytest.mark.parametrize("exact", [False, True], ids=["bfgs", "exact"])
 @pytest.mark.parametrize("name", REGULAR)
-def test_reaches_ipopts_optimum(name: str) -> None:
-    result = solve(PROBLEMS[name], max_iterations=200)
+def test_reaches_ipopts_optimum(name: str, exact: bool) -> None:
+    result = solve(PROBLEMS[name], exact, max_iterations=200)
     assert result.status is Status.CONVERGED
     reference = reference_solutions_of(name)["ipopt"]
     assert abs(result.fun - reference) <= 1e-6 * max(1.0, abs(reference))
@@ -49,10 +79,13 @@ def lagrangian_gradient(problem: HSProblem, result: SQPResult) -> Tensor:
     return grad[0]
 
 
+@pytest.mark.parametrize("exact", [False, True], ids=["bfgs", "exact"])
 @pytest.mark.parametrize("name", REGULAR)
-def test_the_end_is_a_kkt_point(name: str) -> None:
+def test_the_end_is_a_kkt_point(name: str, exact: bool) -> None:
+    """With the exact Hessian the multipliers come back from ``H + sigma A^T A``'s
+    program, corrected by ``sigma A d``; the KKT conditions check them."""
     problem = PROBLEMS[name]
-    result = solve(problem, max_iterations=200)
+    result = solve(problem, exact, max_iterations=200)
     grad = lagrangian_gradient(problem, result).numpy()
     lower, upper = np.array(problem.lower), np.array(problem.upper)
     projected = np.clip(result.x - grad, lower, upper) - result.x
