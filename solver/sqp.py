@@ -457,11 +457,16 @@ def _active_rows(
     with those unknowns fixed."""
     largest = float(mu.max(initial=0.0))
     held = mu > 1e-6 * largest if largest > 0 else np.abs(lin.c_ineq) <= tolerance
+    return held, on_bound(x, lower, upper)
+
+
+def on_bound(x: np.ndarray, lower: np.ndarray, upper: np.ndarray) -> np.ndarray:
+    """Which unknowns of ``x (n,)`` lie on a bound, to rounding."""
     with np.errstate(invalid="ignore"):  # infinite bounds compare False
-        on_bound = (x - lower <= 1e-10 * (1.0 + np.abs(x))) | (
+        result: np.ndarray = (x - lower <= 1e-10 * (1.0 + np.abs(x))) | (
             upper - x <= 1e-10 * (1.0 + np.abs(x))
         )
-    return held, on_bound
+    return result
 
 
 def _lagrangian_gradient(lin: Linearization, lam: np.ndarray, mu: np.ndarray) -> np.ndarray:
@@ -540,12 +545,12 @@ def sl1qp(
             status = Status.MAX_ITERATIONS
             break
         if lagrangian_hessian is not None and pending is not None:
-            held, on_bound = _active_rows(
+            held, bounded = _active_rows(
                 lin, pending[1], options.tolerance_feasibility, x, lower, upper
             )
-            active = np.vstack([lin.j_eq, lin.j_ineq[held], np.eye(n)[on_bound]])
+            active = np.vstack([lin.j_eq, lin.j_ineq[held], np.eye(n)[bounded]])
             B, sigma = convexified(lagrangian_hessian(x, *pending), active)
-            model = _Model(lin, B, x, lower, upper, sigma, held, on_bound)
+            model = _Model(lin, B, x, lower, upper, sigma, held, bounded)
         else:
             model = _Model(lin, B, x, lower, upper)
         outcome = _trust_region_step(model, values, radius, nu, options)
@@ -721,10 +726,7 @@ def _projected_step(
     rows = np.vstack([lin.j_eq, lin.j_ineq[held]])
     target = -np.concatenate([c_eq_d, np.maximum(c_in_d[held], 0.0)])
     point = model.x + d
-    with np.errstate(invalid="ignore"):  # infinite bounds compare False
-        free = (point - model.lower > 1e-10 * (1.0 + np.abs(point))) & (
-            model.upper - point > 1e-10 * (1.0 + np.abs(point))
-        )
+    free = ~on_bound(point, model.lower, model.upper)
     if rows.shape[0] == 0 or not free.any():
         return d
     correction = np.zeros_like(d)
