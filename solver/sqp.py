@@ -14,21 +14,22 @@ each iteration linearizes every constraint and solves the elastic quadratic prog
 J. Nocedal and S. Wright, *Numerical Optimization*, 2nd ed., Springer 2006, Section
 18.5), which always has a solution, by PIQP's dense interior-point method. The step is
 kept by the ratio of the l1 merit function's actual decrease ``phi = f + nu |c|_1`` to
-the model's; a rejected step gets one second-order correction (the same program with
-the constraints' values at ``x + d``, which meets their curvature along ``d``: without
-it the trust region shrank to 2e-4 on the synthesis' stage 2, the Maratos effect), then
-a smaller region. ``B`` is the Lagrangian's Hessian made positive definite, anew at
-every point, or Powell's damped BFGS updates of it. The penalty ``nu`` grows when the
-multipliers of a step the region does not cut exceed half of it, or when a 1000 times
-larger penalty would make the linearized constraints much more feasible (a steering
-rule after Byrd, Nocedal and Waltz, 2008).
+the model's; a rejected step gets second-order corrections (the least-squares
+projection of ``x + d`` back onto the rows the step holds, then the same program with
+the constraints' values at ``x + d``; they meet the constraints' curvature along ``d``:
+without them the trust region shrank to 2e-4 on the synthesis' stage 2, the Maratos
+effect), then a smaller region. ``B`` is the Lagrangian's Hessian made positive
+definite, anew at every point, or Powell's damped BFGS updates of it. The penalty
+``nu`` grows when the least-squares multipliers of a step the region does not cut
+exceed half of it, or when a 1000 times larger penalty would make the linearized
+constraints much more feasible (a steering rule after Byrd, Nocedal and Waltz, 2008).
 
 Why it exists: the augmented Lagrangian's L-BFGS subproblems do the global work well
 (from a motion whose landing needs six times the ankles' torque limits to a feasible
 one) but end far from stationary, because their curvature pairs cannot follow which of
 thousands of inequality rows are active; with the rows linearized, an active set of
-about 90 rows is found at once. (On that stage 2 it still does not converge: near
-stationarity 1e-2 its trust region shrinks and progress turns linear; see the README.)
+about 90 rows is found at once. From a 2000-iteration end of the synthesis' stage 2 on
+the 2 s jump it converges in 28 iterations, the last three going 1e-2, 5e-4, 5e-8.
 
 Arrays are NumPy float64: the quadratic programs are dense in ``n`` and solved on one
 point at a time. Each constraint's Jacobian is needed at every iteration, so this suits
