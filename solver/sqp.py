@@ -290,10 +290,8 @@ class _Model:
         """``H d``: ``B d`` without ``sigma A^T A d``."""
         product: np.ndarray = self.B @ d
         if self.sigma > 0 and self.held is not None and self.on_bound is not None:
-            j_eq, j_held = self.lin.j_eq, self.lin.j_ineq[self.held]
-            product = product - self.sigma * (
-                j_eq.T @ (j_eq @ d) + j_held.T @ (j_held @ d) + np.where(self.on_bound, d, 0.0)
-            )
+            A = _stiffened_rows(self.lin, self.held, self.on_bound)
+            product = product - self.sigma * (A.T @ (A @ d))
         return product
 
     def multipliers(
@@ -338,22 +336,33 @@ def _solve_program(model: _Model, radius: float, nu: float) -> _Step:
     infeasibility = l1_infeasibility(linear_eq, linear_in)
     at_step = float(lin.grad @ d + 0.5 * d @ B @ d) + nu * infeasibility
     predicted = nu * l1_infeasibility(lin.c_eq, lin.c_ineq) - at_step
-    largest = _largest_least_squares_multiplier(model, d, rows, step_lo, step_hi, nu)
+    free = _off_step_bounds(d, step_lo, step_hi)
+    largest = _largest_least_squares_multiplier(model, d, rows, linear_eq, linear_in, free, nu)
     return _Step(d, lam, mu, predicted, largest, infeasibility)
+
+
+def _off_step_bounds(d: np.ndarray, step_lo: np.ndarray, step_hi: np.ndarray) -> np.ndarray:
+    """Which entries of the step ``d (n,)`` are off its bounds (the unknowns' and the
+    trust region's)."""
+    slack = 1e-9 * np.maximum(1.0, np.abs(d))
+    free: np.ndarray = (d > step_lo + slack) & (d < step_hi - slack)
+    return free
 
 
 def _largest_least_squares_multiplier(
     model: _Model,
     d: np.ndarray,
     rows: np.ndarray,
-    step_lo: np.ndarray,
-    step_hi: np.ndarray,
+    linear_eq: np.ndarray,
+    linear_in: np.ndarray,
+    free: np.ndarray,
     nu: float,
 ) -> float:
     """The largest magnitude of the minimum-norm multipliers that make the program's
-    Lagrangian stationary at ``d (n,)`` over the unknowns off their bounds: the rows the
-    step meets within ``ACTIVE_TOLERANCE`` enter as unknowns, the rows it leaves
-    violated with their elastic multiplier ``nu``.
+    Lagrangian stationary at ``d (n,)`` over the unknowns ``free (n,)``: of the
+    linearized equalities ``linear_eq (m_E,)`` and inequality ``rows`` ``linear_in``
+    there, those the step meets within ``ACTIVE_TOLERANCE`` enter as unknowns, those it
+    leaves violated with their elastic multiplier ``nu``.
 
     Why not the program's own multipliers: where active rows are linearly dependent
     (the synthesis' COP, friction and torque rows at a landing) their multipliers are
@@ -363,8 +372,6 @@ def _largest_least_squares_multiplier(
     on rows violated by 1e-7 at a trial point then rejected steps the model predicted
     well."""
     lin = model.lin
-    linear_eq = lin.c_eq + lin.j_eq @ d
-    linear_in = lin.c_ineq[rows] + lin.j_ineq[rows] @ d
     unmet_eq = np.abs(linear_eq) > ACTIVE_TOLERANCE
     unmet_in = linear_in > ACTIVE_TOLERANCE
     gradient = (
@@ -376,8 +383,6 @@ def _largest_least_squares_multiplier(
     active = np.vstack(
         [lin.j_eq[~unmet_eq], lin.j_ineq[rows[np.abs(linear_in) <= ACTIVE_TOLERANCE]]]
     )
-    slack = 1e-9 * np.maximum(1.0, np.abs(d))
-    free = (d > step_lo + slack) & (d < step_hi - slack)
     if active.shape[0] == 0 or not free.any():
         return 0.0
     # Directions of nearly dependent rows (singular values below 1e-6 of the largest)
@@ -439,29 +444,29 @@ def convexified(
     return result, 0.0
 
 
-def _active_rows(
-    lin: Linearization,
-    mu: np.ndarray,
-    tolerance: float,
-    x: np.ndarray,
-    lower: np.ndarray,
-    upper: np.ndarray,
-) -> tuple[np.ndarray, np.ndarray]:
-    """Which inequalities ``(m_I,)`` have a positive multiplier (without any, which are
-    within ``tolerance`` of active) and which unknowns ``x (n,)`` are on a bound: with
-    the equalities, the rows :func:`convexified` stiffens.
+def _held_rows(lin: Linearization, mu: np.ndarray, tolerance: float) -> np.ndarray:
+    """Which inequalities ``(m_I,)`` have a positive multiplier ``mu`` (without any,
+    which are within ``tolerance`` of active).
 
     Only the rows the multipliers hold: a row near active but free to move, stiffened
-    by ``sigma``, shortens the step along it. The bounds count: on the synthesis' stage
-    2 near its end the Hessian had a negative eigenvalue (-0.3) on the tangent space of
-    the constraints alone, along 13 unknowns at their bounds, and none (smallest 0.019)
-    with those unknowns fixed."""
+    by ``sigma``, shortens the step along it."""
     largest = float(mu.max(initial=0.0))
-    held = mu > 1e-6 * largest if largest > 0 else np.abs(lin.c_ineq) <= tolerance
-    return held, on_bound(x, lower, upper)
+    held: np.ndarray = mu > 1e-6 * largest if largest > 0 else np.abs(lin.c_ineq) <= tolerance
+    return held
 
 
-def on_bound(x: np.ndarray, lower: np.ndarray, upper: np.ndarray) -> np.ndarray:
+def _stiffened_rows(lin: Linearization, held: np.ndarray, bounded: np.ndarray) -> np.ndarray:
+    """``A (k, n)``, the rows :func:`convexified` stiffens: every equality, the ``held``
+    inequalities ``(m_I,)`` and the bounds of the unknowns ``bounded (n,)`` on one.
+
+    The bounds count: on the synthesis' stage 2 near its end the Hessian had a negative
+    eigenvalue (-0.3) on the tangent space of the constraints alone, along 13 unknowns
+    at their bounds, and none (smallest 0.019) with those unknowns fixed."""
+    rows: np.ndarray = np.vstack([lin.j_eq, lin.j_ineq[held], np.eye(lin.grad.shape[0])[bounded]])
+    return rows
+
+
+def _on_bound(x: np.ndarray, lower: np.ndarray, upper: np.ndarray) -> np.ndarray:
     """Which unknowns of ``x (n,)`` lie on a bound, to rounding."""
     with np.errstate(invalid="ignore"):  # infinite bounds compare False
         result: np.ndarray = (x - lower <= 1e-10 * (1.0 + np.abs(x))) | (
@@ -546,11 +551,11 @@ def sl1qp(
             status = Status.MAX_ITERATIONS
             break
         if lagrangian_hessian is not None and pending is not None:
-            held, bounded = _active_rows(
-                lin, pending[1], options.tolerance_feasibility, x, lower, upper
+            held = _held_rows(lin, pending[1], options.tolerance_feasibility)
+            bounded = _on_bound(x, lower, upper)
+            B, sigma = convexified(
+                lagrangian_hessian(x, *pending), _stiffened_rows(lin, held, bounded)
             )
-            active = np.vstack([lin.j_eq, lin.j_ineq[held], np.eye(n)[bounded]])
-            B, sigma = convexified(lagrangian_hessian(x, *pending), active)
             model = _Model(lin, B, x, lower, upper, sigma, held, bounded)
         else:
             model = _Model(lin, B, x, lower, upper)
@@ -679,10 +684,9 @@ def _trust_region_step(
         length = float(np.abs(step.d).max(initial=0.0))
         if step.predicted <= 1e-14 * max(1.0, abs(phi)):
             # The model sees nothing left to gain: keep the step only if it does not
-            # raise the merit function beyond rounding (a program solved inexactly, at a penalty of
-            # 1e10, once took HS 13 from f = 1 + 3e-7 to 1.96).
-            f, c_eq_d, c_in_d = values(x + step.d)
-            if f + nu * l1_infeasibility(c_eq_d, c_in_d) <= phi + 1e-12 * max(1.0, abs(phi)):
+            # raise the merit function beyond rounding (a program solved inexactly, at
+            # a penalty of 1e10, once took HS 13 from f = 1 + 3e-7 to 1.96).
+            if _merit(values, x + step.d, nu)[0] <= phi + 1e-12 * max(1.0, abs(phi)):
                 return step, radius, nu, False
             return None
         ratio, c_eq_d, c_in_d = _ratio(values, x, step.d, step.predicted, phi, nu)
@@ -727,7 +731,7 @@ def _projected_step(
     rows = np.vstack([lin.j_eq, lin.j_ineq[held]])
     target = -np.concatenate([c_eq_d, np.maximum(c_in_d[held], 0.0)])
     point = model.x + d
-    free = ~on_bound(point, model.lower, model.upper)
+    free = ~_on_bound(point, model.lower, model.upper)
     if rows.shape[0] == 0 or not free.any():
         return d
     correction = np.zeros_like(d)
@@ -741,11 +745,17 @@ def _ratio(
 ) -> tuple[float, np.ndarray, np.ndarray]:
     """The merit function's actual decrease over the model's ``predicted`` (-inf where
     the trial point is not finite), and the constraints there."""
-    f, c_eq, c_ineq = values(x + d)
-    trial = f + nu * l1_infeasibility(c_eq, c_ineq)
+    trial, c_eq, c_ineq = _merit(values, x + d, nu)
     if not math.isfinite(trial):
         return -math.inf, c_eq, c_ineq
     return (phi - trial) / predicted, c_eq, c_ineq
+
+
+def _merit(values: Values, point: np.ndarray, nu: float) -> tuple[float, np.ndarray, np.ndarray]:
+    """The l1 merit function ``f + nu |c|_1`` at ``point (n,)``, and the constraints
+    there."""
+    f, c_eq, c_ineq = values(point)
+    return f + nu * l1_infeasibility(c_eq, c_ineq), c_eq, c_ineq
 
 
 def linearization_of(
