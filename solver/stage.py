@@ -28,6 +28,11 @@ from solver.sqp import Linearization
 # heel lifts), enough for a quadratic model.
 HESSIAN_STEP = 1e-6
 
+# Copies of a job evaluated in one pass for its derivatives. All 224 of the 2 s jump at
+# once took 1.25 times the CPU time of 32 at a time (15 s against 12 s for the
+# Jacobians; 16 and 64 took 12-14 s).
+COPIES_PER_PASS = 32
+
 
 class StageEvaluator:
     """Trajectory, dynamics, objective and constraints of one ``x``, computed once for
@@ -73,12 +78,12 @@ class StageLinearization:
     objective times ``f_scale`` (its objective scale), the constraints in their own units,
     so that the tolerances mean what they mean to :func:`solver.optimizer.minimize`.
 
-    Derivatives come from batches of ``N + 1`` copies of the job through the problem's
-    own batch dimension: the Jacobians from one forward-mode pass (copy ``i`` carries
-    the tangent of unknown ``i``), the Lagrangian's Hessian from one reverse pass over
-    the copies moved by ``HESSIAN_STEP`` along each unknown (forward differences of the
-    gradient). Either costs about ``N`` evaluations batched: 10-20 s for the 2 s jump's
-    224 unknowns on one thread.
+    Derivatives come from batches of copies of the job through the problem's own batch
+    dimension, ``COPIES_PER_PASS`` at a time: the Jacobians from forward-mode passes
+    (copy ``i`` carries the tangent of unknown ``i``), the Lagrangian's Hessian from
+    reverse passes over copies moved by ``HESSIAN_STEP`` along each unknown (forward
+    differences of the gradient). Either costs about ``N`` evaluations: 9-12 s for the 2 s
+    jump's 224 unknowns on one thread.
     """
 
     def __init__(self, problem: Problem, stage: int, scale: Tensor, f_scale: float) -> None:
@@ -87,7 +92,7 @@ class StageLinearization:
         self.problem, self.stage, self.f_scale = problem, stage, f_scale
         self.scale = scale.reshape(-1).to(torch.float64)
         n = self.scale.shape[0]
-        self.copies = stack_problems([problem] * (n + 1))
+        self.copies = stack_problems([problem] * min(n, COPIES_PER_PASS))
         self.lower = (lower_bounds(problem).reshape(-1) / self.scale).numpy()
         self.upper = (upper_bounds(problem).reshape(-1) / self.scale).numpy()
 
@@ -103,40 +108,70 @@ class StageLinearization:
         return float(terms.total[0]) * self.f_scale, cons.eq[0].numpy(), cons.ineq[0].numpy()
 
     def linearize(self, z: np.ndarray) -> Linearization:
-        """Values, gradient and Jacobians at ``z`` (copy 0 carries no tangent)."""
-        n = self.scale.shape[0]
-        x = self.to_x(z).expand(n + 1, n).clone()
-        tangents = torch.cat([torch.zeros(1, n, dtype=x.dtype), torch.diag(self.scale)])
-        with fwad.dual_level():
-            evaluator = StageEvaluator(self.copies, self.stage)
-            dual = fwad.make_dual(x, tangents)  # type: ignore[no-untyped-call]
-            _, _, terms, cons = evaluator.evaluate(dual)
-            total, eq, ineq = (
-                fwad.unpack_dual(v)  # type: ignore[no-untyped-call]
-                for v in (terms.total, cons.eq, cons.ineq)
-            )
-            return Linearization(
-                fun=float(total.primal[0]) * self.f_scale,
-                grad=total.tangent[1:].detach().numpy() * self.f_scale,
-                c_eq=eq.primal[0].detach().numpy(),
-                c_ineq=ineq.primal[0].detach().numpy(),
-                j_eq=eq.tangent[1:].detach().T.numpy().copy(),
-                j_ineq=ineq.tangent[1:].detach().T.numpy().copy(),
-            )
+        """Values, gradient and Jacobians at ``z``."""
+        x = self.to_x(z)
+        passes = [self._tangents(x, chunk) for chunk in self._chunks()]
+        total, eq, ineq = passes[0][0]
+        derivatives = zip(*(t for _, t in passes), strict=True)
+        grad, j_eq, j_ineq = (torch.cat(parts) for parts in derivatives)
+        return Linearization(
+            fun=float(total) * self.f_scale,
+            grad=grad.numpy() * self.f_scale,
+            c_eq=eq.numpy(),
+            c_ineq=ineq.numpy(),
+            j_eq=j_eq.T.numpy().copy(),
+            j_ineq=j_ineq.T.numpy().copy(),
+        )
 
     def lagrangian_hessian(self, z: np.ndarray, lam: np.ndarray, mu: np.ndarray) -> np.ndarray:
         """``(N, N)`` Hessian of ``f_scale f + lam c_E + mu c_I`` in ``z``, symmetrized."""
         n = self.scale.shape[0]
-        points = np.vstack([z[None], z[None] + HESSIAN_STEP * np.eye(n)])
-        x = (torch.from_numpy(points) * self.scale).requires_grad_(True)
-        _, _, terms, cons = StageEvaluator(self.copies, self.stage).evaluate(x)
+        at = self._lagrangian_gradients(z[None], lam, mu)
+        moved = z[None] + HESSIAN_STEP * np.eye(n)
+        H = np.vstack([self._lagrangian_gradients(moved[c], lam, mu) for c in self._chunks()])
+        H = (H - at) / HESSIAN_STEP
+        symmetric: np.ndarray = 0.5 * (H + H.T)
+        return symmetric
+
+    def _chunks(self) -> list[slice]:
+        """The unknowns' indices, ``COPIES_PER_PASS`` to a pass."""
+        n = self.scale.shape[0]
+        return [slice(i, min(i + COPIES_PER_PASS, n)) for i in range(0, n, COPIES_PER_PASS)]
+
+    def _batch(self, size: int) -> Problem:
+        return self.copies if size == self.copies.jobs else stack_problems([self.problem] * size)
+
+    def _tangents(
+        self, x: Tensor, chunk: slice
+    ) -> tuple[tuple[Tensor, Tensor, Tensor], tuple[Tensor, Tensor, Tensor]]:
+        """The values ``(f, c_E (m_E,), c_I (m_I,))`` at ``x (1, N)`` and their
+        derivatives ``(k,)``, ``(k, m_E)``, ``(k, m_I)`` along the ``k`` unknowns of
+        ``chunk``, by one forward-mode pass over ``k`` copies."""
+        tangents = torch.diag(self.scale)[chunk]
+        k = tangents.shape[0]
+        with fwad.dual_level():
+            dual = fwad.make_dual(x.expand(k, -1).clone(), tangents)  # type: ignore[no-untyped-call]
+            _, _, terms, cons = StageEvaluator(self._batch(k), self.stage).evaluate(dual)
+            unpacked = [
+                fwad.unpack_dual(v)  # type: ignore[no-untyped-call]
+                for v in (terms.total, cons.eq, cons.ineq)
+            ]
+        total, eq, ineq = (u.primal[0].detach() for u in unpacked)
+        d_total, d_eq, d_ineq = (u.tangent.detach() for u in unpacked)
+        return (total, eq, ineq), (d_total, d_eq, d_ineq)
+
+    def _lagrangian_gradients(
+        self, points: np.ndarray, lam: np.ndarray, mu: np.ndarray
+    ) -> np.ndarray:
+        """``(k, N)`` gradients in ``z`` of the Lagrangian at ``points (k, N)``, by one
+        reverse pass over ``k`` copies."""
+        x = (torch.from_numpy(np.ascontiguousarray(points)) * self.scale).requires_grad_(True)
+        _, _, terms, cons = StageEvaluator(self._batch(x.shape[0]), self.stage).evaluate(x)
         lagrangian = (
             terms.total * self.f_scale
             + cons.eq @ torch.from_numpy(lam)
             + cons.ineq @ torch.from_numpy(mu)
         ).sum()
         (grad,) = torch.autograd.grad(lagrangian, x)
-        grad_z = (grad * self.scale).numpy()
-        H = (grad_z[1:] - grad_z[0][None]) / HESSIAN_STEP
-        symmetric: np.ndarray = 0.5 * (H + H.T)
-        return symmetric
+        gradients: np.ndarray = (grad * self.scale).numpy()
+        return gradients

@@ -99,6 +99,33 @@ def test_derivatives_match_central_differences(
     np.testing.assert_allclose(hessian @ d, expected, rtol=0, atol=1e-2 * np.abs(expected).max())
 
 
+def test_passes_of_a_few_copies_give_the_one_pass_derivatives(
+    problem: Problem, linearization: StageLinearization, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """Derivatives taken 9 copies to a pass (the last pass shorter) equal those of one
+    pass over every unknown."""
+    import solver.stage
+
+    rng = np.random.default_rng(2)
+    z = (problem.initial[0] / linearization.scale).numpy()
+    n = z.shape[0]
+    _, c_eq, c_in = linearization.values(z)
+    lam, mu = rng.normal(size=c_eq.shape), rng.uniform(size=c_in.shape)
+    monkeypatch.setattr(solver.stage, "COPIES_PER_PASS", n)
+    whole = StageLinearization(problem, 2, linearization.scale, linearization.f_scale)
+    one = whole.linearize(z), whole.lagrangian_hessian(z, lam, mu)
+    monkeypatch.setattr(solver.stage, "COPIES_PER_PASS", 9)
+    assert n % 9 != 0
+    few = StageLinearization(problem, 2, linearization.scale, linearization.f_scale)
+    several = few.linearize(z), few.lagrangian_hessian(z, lam, mu)
+    for field in ("grad", "c_eq", "c_ineq", "j_eq", "j_ineq"):
+        np.testing.assert_allclose(
+            getattr(several[0], field), getattr(one[0], field), rtol=0, atol=1e-12
+        )
+    # Forward differences at a step of 1e-6 amplify the passes' rounding a millionfold.
+    np.testing.assert_allclose(several[1], one[1], rtol=0, atol=1e-8 * np.abs(one[1]).max())
+
+
 def test_one_job_only(db: MotionDatabase, problem: Problem) -> None:
     from solver.problem import stack_problems
 
