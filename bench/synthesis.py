@@ -6,15 +6,17 @@ and writes ``bench/results/synthesis.json``:
 1. the cost of one evaluation of the problem (unknowns -> trajectory with IK -> inverse
    dynamics -> objective and constraints) and of its gradient, split by step (best of
    several runs), which is what every optimizer iteration pays about once;
-2. one solve, both stages, under ``LOWDIM_BENCH_SECONDS`` (default 240) of wall time
-   in all (the spec's ``time_limit_s`` bounds the whole solve; stage 2 gets what stage 1
-   leaves): status, iterations, objective, largest violation and its constraint
+2. one solve, both stages, as ``lowdim synth`` solves the spec (the augmented
+   Lagrangian, then the SQP finish of each stage), within the spec's ``time_limit_s``
+   (``LOWDIM_BENCH_SECONDS`` replaces it; it bounds the whole solve, stage 2 gets what
+   stage 1 leaves): status, iterations, objective, largest violation and its constraint
    family per stage, and then ``lowdim check``'s metrics of the output motion.
 
-The jump: CMU 13_11 (subject 13's forward jump, a cgspeed-daz BVH) sketched by
-``spec-from-clip`` with a basis of the other forward jumps of the subject (13_13, 13_39,
-13_40) at d = 7, and its first stance shortened so that the whole motion lasts 2 s.
-Times are wall-clock on this machine and vary with its load.
+The jump: ``examples/jump_forward_2s.json``, CMU 13_11 (subject 13's forward jump, a
+cgspeed-daz BVH) sketched by ``spec-from-clip`` with a basis of the other forward jumps
+of the subject (13_13, 13_39, 13_40) at d = 7, and its first stance shortened so that
+the whole motion lasts 2 s (:func:`jump_spec` makes it again from the clip). Times are
+wall-clock on this machine and vary with its load.
 """
 
 from __future__ import annotations
@@ -23,6 +25,7 @@ import os
 import time
 from collections.abc import Callable
 from dataclasses import asdict
+from pathlib import Path
 
 import torch
 
@@ -39,10 +42,12 @@ from solver.synthesis import StageReport, synthesize
 
 CLIP, BASIS, DIMS, DURATION = "13_11", ["13_13", "13_39", "13_40"], 7, 2.0
 REPEATS = 5
+EXAMPLE = Path(__file__).parent.parent / "examples" / "jump_forward_2s.json"
 
 
 def jump_spec(db: MotionDatabase, seconds: float) -> JobSpec:
-    """The 2-second jump (module doc)."""
+    """The 2-second jump (module doc) sketched again from its clip, with the solver's
+    defaults and a time limit of ``seconds``."""
     made = spec_from_clip(db.load(CLIP), db.get(CLIP), BasisChoice(clips=BASIS, dims=DIMS), CLIP)
     phases = list(made.phases)
     rest = sum(float(p.duration or 0.0) for p in phases[1:])
@@ -59,10 +64,11 @@ def jump_spec(db: MotionDatabase, seconds: float) -> JobSpec:
 def print_stage(s: StageReport, prefix: str = "") -> None:
     """One line: the stage's status, iterations, time, objective and worst violation."""
     worst = max(s.worst_families.items(), key=lambda kv: kv[1], default=("-", 0.0))
+    station = "-" if s.stationarity is None else f"{s.stationarity:.2e}"
     print(
         f"{prefix}stage {s.stage}: {s.status[:40]:14s} {s.iterations:5d} iterations "
-        f"{s.wall_time:7.1f} s  objective {s.objective:9.4g}  "
-        f"max violation {s.max_violation:.2e} ({worst[0]})"
+        f"+ {s.sqp_iterations:3d} SQP {s.wall_time:7.1f} s  objective {s.objective:9.4g}  "
+        f"max violation {s.max_violation:.2e} ({worst[0]})  stationarity {station}"
     )
 
 
@@ -110,9 +116,13 @@ def evaluation_profile(db: MotionDatabase, spec: JobSpec) -> dict[str, float]:
 
 
 def main() -> None:
-    seconds = float(os.environ.get("LOWDIM_BENCH_SECONDS", "240"))
     db = single_thread_database()
-    spec = jump_spec(db, seconds)
+    spec = JobSpec.model_validate_json(EXAMPLE.read_text(encoding="utf-8"))
+    if "LOWDIM_BENCH_SECONDS" in os.environ:
+        seconds = float(os.environ["LOWDIM_BENCH_SECONDS"])
+        spec = spec.model_copy(
+            update={"solver": spec.solver.model_copy(update={"time_limit_s": seconds})}
+        )
     profile = evaluation_profile(db, spec)
     print(f"{spec.name}: {int(profile['unknowns'])} unknowns, {int(profile['samples'])} samples")
     for key, value in profile.items():
@@ -140,7 +150,7 @@ def main() -> None:
     out = {
         "machine": single_thread_machine(),
         "spec": spec.name,
-        "time_limit_s": seconds,
+        "time_limit_s": spec.solver.time_limit_s,
         "evaluation": profile,
         "stages": stages,
         "total_wall_s": wall,

@@ -61,7 +61,7 @@ class Settings(BaseSettings):
     max_iterations: int = Field(default=20_000, ge=1, description="solver iterations per stage")
     max_queued_per_key: int = Field(default=100, ge=1, description="queued jobs per key (429)")
     job_time_limit_s: float = Field(
-        default=1800.0, gt=0, description="wall clock of one solve; the best iterate is kept"
+        default=3600.0, gt=0, description="wall clock of one solve; the best iterate is kept"
     )
 
     @property
