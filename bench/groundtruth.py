@@ -16,7 +16,8 @@ does the same for the jump turns of the cmu-31 convention (91_46, 91_51, 91_53, 
 root's heading out of the space (``basis.heading``), so that 91_58's 265 degrees come
 from turns of at most 176.
 
-Each solve runs under ``LOWDIM_BENCH_SECONDS`` (default 900) of wall time on one torch
+Each solve runs ``ITERATIONS`` augmented-Lagrangian iterations a stage and then the
+SQP finish, under ``LOWDIM_BENCH_SECONDS`` (default 7200) of wall time on one torch
 thread. Rows are merged into ``bench/results/groundtruth.json`` by clip, D and W, so
 that they can be measured in separate runs; the synthesized BVHs go beside it.
 """
@@ -45,6 +46,9 @@ RESULTS = Path(__file__).parent / "results"
 CONVENTION, BEHAVIORS = "cgspeed-daz", ("jump_forward", "jump_vertical")
 TURNS_CONVENTION, TURNS = "cmu-31", "jump_turn"
 GAITS = ("run", "walk")
+# The augmented Lagrangian's iterations per stage before the SQP finish, as the
+# examples ask (the 2 s jump's stages converged from there).
+ITERATIONS = 2000
 
 
 def jump_clips(db: MotionDatabase) -> tuple[list[str], list[str]]:
@@ -82,7 +86,9 @@ def measure(
     spec = spec.model_copy(
         update={
             "basis": spec.basis.model_copy(update={"dims": d}),
-            "solver": spec.solver.model_copy(update={"time_limit_s": seconds}),
+            "solver": spec.solver.model_copy(
+                update={"time_limit_s": seconds, "max_iterations": ITERATIONS}
+            ),
             "weights": spec.weights.model_copy(update={"prior": prior}),
         }
     )
@@ -160,7 +166,7 @@ def main() -> None:
     parser.add_argument("--heading", choices=("in_basis", "separate"), default="in_basis")
     parser.add_argument("--behavior", choices=GAITS, help="runs or walks instead of jumps")
     args = parser.parse_args()
-    seconds = float(os.environ.get("LOWDIM_BENCH_SECONDS", "900"))
+    seconds = float(os.environ.get("LOWDIM_BENCH_SECONDS", "7200"))
     db = single_thread_database()
     forward, jumps = jump_clips(db)
     kind = f"{CONVENTION} forward jump"
