@@ -86,7 +86,7 @@ def evaluation_profile(db: MotionDatabase, spec: JobSpec) -> dict[str, float]:
     problem = build_problem(db, spec)
     x = problem.initial.clone()
     with torch.no_grad():
-        motion = trajectory(problem, x)
+        motion = trajectory(problem, x, conserve_momentum=True)
         dynamics = evaluate_dynamics(problem, motion)
 
         def run_objective() -> None:
@@ -95,14 +95,14 @@ def evaluation_profile(db: MotionDatabase, spec: JobSpec) -> dict[str, float]:
             constraints(problem, x, motion, dynamics, 2, ground)
 
         steps = {
-            "trajectory_and_ik_s": best_of(lambda: trajectory(problem, x)),
+            "trajectory_and_ik_s": best_of(lambda: trajectory(problem, x, conserve_momentum=True)),
             "inverse_dynamics_s": best_of(lambda: evaluate_dynamics(problem, motion)),
             "objective_and_constraints_s": best_of(run_objective),
         }
 
     def with_gradient() -> None:
         point = x.clone().requires_grad_(True)
-        m = trajectory(problem, point)
+        m = trajectory(problem, point, conserve_momentum=True)
         d = evaluate_dynamics(problem, m)
         ground = stance_ground(problem, d, m.pitch)
         terms = objective_terms(problem, m, d, ground)
