@@ -5,6 +5,8 @@ from __future__ import annotations
 
 import json
 import math
+import time
+from collections.abc import Callable
 from pathlib import Path
 from typing import Annotated
 
@@ -278,6 +280,34 @@ def _report_table(model: CheckReportModel) -> str:
     return "\n".join(lines)
 
 
+# Seconds between progress lines: the augmented Lagrangian's iterations (about 0.1 s
+# each) print every few dozen, the SQP finish's (10-60 s each) every one.
+PROGRESS_SECONDS = 5.0
+
+
+def progress_printer(
+    every: float = PROGRESS_SECONDS, clock: Callable[[], float] = time.monotonic
+) -> Callable[[JobProgress], None]:
+    """A progress callback that writes the first event and then at most one line per
+    ``every`` seconds to stderr: stage, outer and inner iteration, objective and largest
+    violation."""
+    last = [-math.inf]
+
+    def progress(update: JobProgress) -> None:
+        now = clock()
+        if now - last[0] < every:
+            return
+        last[0] = now
+        p = update.progress
+        typer.echo(
+            f"stage {update.stage} outer {p.outer_iteration:3d} inner {p.inner_iteration:4d} "
+            f"objective {float(p.objective):12.5g} violation {float(p.max_violation):9.3g}",
+            err=True,
+        )
+
+    return progress
+
+
 def synth_command(
     spec_path: Annotated[Path, typer.Argument(help="Job spec (JSON).", metavar="SPEC.json")],
     output: Annotated[Path, typer.Option("-o", "--output", help="BVH file to write.")],
@@ -304,20 +334,8 @@ def synth_command(
     """
     spec = _read_spec(spec_path)
     db = open_database(mocap_dir, exit_code=2)
-    seen = {"count": 0}
-
-    def progress(update: JobProgress) -> None:
-        seen["count"] += 1
-        p = update.progress
-        if seen["count"] % 50 == 0:
-            typer.echo(
-                f"stage {update.stage} outer {p.outer_iteration:3d} inner {p.inner_iteration:4d} "
-                f"objective {float(p.objective):12.5g} violation {float(p.max_violation):9.3g}",
-                err=True,
-            )
-
     try:
-        result = synthesize([spec], db, callback=progress)[0]
+        result = synthesize([spec], db, callback=progress_printer())[0]
     except (BVHError, ValueError) as exc:
         raise fail(str(exc), BAD_INPUT) from None
     write_bvh(result.motion, output)

@@ -85,3 +85,19 @@ def test_db_show_unknown_clip_and_broken_file(tmp_path: Path) -> None:
     broken.write_text("HIERARCHY\nROOT hip\n{\n  OFFSET 0 0\n")
     result = runner.invoke(app, ["db", "show", str(broken)])
     assert result.exit_code == 1 and "broken.bvh:4" in result.output
+
+
+def test_synth_progress_prints_a_line_every_few_seconds(capsys: pytest.CaptureFixture[str]) -> None:
+    """The first event and then one per interval, whatever the events' rate: the fast
+    augmented-Lagrangian iterations thinned, every slow SQP iteration shown."""
+    from service.cli_synth import progress_printer
+    from solver.optimizer import Progress
+    from solver.synthesis import JobProgress
+
+    times = iter([0.0, 1.0, 4.9, 5.0, 5.1, 12.0, 30.0])
+    printer = progress_printer(every=5.0, clock=lambda: next(times))
+    for k in range(7):
+        printer(JobProgress(0, 2, 2, Progress(0, 1, k + 1, k + 1, 10.0 - k, 0.1, 0.01)))
+    lines = capsys.readouterr().err.splitlines()
+    assert [line.split()[5] for line in lines] == ["1", "4", "6", "7"]
+    assert lines[0].startswith("stage 2 outer   1 inner    1 objective")
