@@ -2,6 +2,7 @@
 
 from solver.asf import ASFError, parse_amc, parse_asf, read_asf_amc
 from solver.bvh import BVHError, BVHLimits, format_bvh, parse_bvh, read_bvh, write_bvh
+from solver.deepmimic import DeepMimicError, read_deepmimic
 from solver.motion import Motion
 from solver.optimizer import (
     MinimizeResult,
@@ -17,6 +18,7 @@ __all__ = [
     "ASFError",
     "BVHError",
     "BVHLimits",
+    "DeepMimicError",
     "EndSite",
     "MinimizeResult",
     "Motion",
@@ -32,5 +34,6 @@ __all__ = [
     "parse_bvh",
     "read_asf_amc",
     "read_bvh",
+    "read_deepmimic",
     "write_bvh",
 ]
