@@ -35,7 +35,7 @@ import torch
 
 from solver.bvh import DEFAULT_LIMITS, BVHError, BVHLimits
 from solver.motion import Motion
-from solver.rotation import euler_alternative, euler_to_matrix, matrix_to_euler
+from solver.rotation import continuous_euler, euler_to_matrix
 from solver.skeleton import EndSite, Skeleton
 
 METRES_PER_INCH = 0.0254
@@ -400,22 +400,6 @@ def _rotation(angles: np.ndarray, axes: str) -> torch.Tensor:
     return euler_to_matrix(t.flip(-1), axes[::-1])
 
 
-def _continuous_euler(R: torch.Tensor) -> np.ndarray:
-    """``(T, J, 3)`` :data:`CHANNEL_ORDER` angles of rotations ``R (T, J, 3, 3)``, each
-    frame's triple (of its two, shifted by whole turns) the nearest the previous
-    frame's, so that no channel jumps by a turn."""
-    angles = matrix_to_euler(R, CHANNEL_ORDER)
-    candidates = torch.stack((angles, euler_alternative(angles, CHANNEL_ORDER)), dim=-2)
-    out = angles.clone()
-    two_pi = 2 * math.pi
-    for t in range(1, R.shape[0]):
-        previous = out[t - 1][:, None, :]  # (J, 1, 3)
-        shifted = candidates[t] + two_pi * torch.round((previous - candidates[t]) / two_pi)
-        pick = (shifted - previous).abs().sum(-1).argmin(-1)  # (J,)
-        out[t] = shifted[torch.arange(shifted.shape[0]), pick]
-    return out.numpy()
-
-
 def _end_site(bone: ASFBone, joint: int, unit: float) -> EndSite:
     """The tip of a bone without children, in its joint's frame (metres)."""
     x, y, z = (float(v) for v in bone.length * bone.direction * unit)
@@ -456,7 +440,7 @@ def asf_to_motion(skeleton: ASFSkeleton, values: dict[str, np.ndarray], fps: flo
         C = _rotation(bone.axis, bone.axis_order)
         M = _rotation(values[name] * scale, "".join(bone.dof)).expand(frames, 3, 3)
         local.append(C @ M @ C.T)
-    angles = _continuous_euler(torch.stack(local, dim=1))  # (T, J, 3)
+    angles = continuous_euler(torch.stack(local, dim=1), CHANNEL_ORDER).numpy()  # (T, J, 3)
     columns = [(translation + skeleton.root_position) * unit, angles.reshape(frames, -1)]
     return Motion(
         skeleton=Skeleton(

@@ -39,7 +39,7 @@ import torch
 
 from solver.bvh import DEFAULT_LIMITS, BVHError, BVHLimits
 from solver.motion import Motion
-from solver.rotation import euler_alternative, matrix_to_euler, quaternion_to_matrix
+from solver.rotation import continuous_euler, quaternion_to_matrix
 from solver.skeleton import EndSite, Skeleton
 
 CHANNEL_ORDER = "ZYX"  # a spherical joint's channels: R = Rz Ry Rx
@@ -201,22 +201,6 @@ def _quaternions(values: np.ndarray, what: str, source: str) -> torch.Tensor:
     return quaternion_to_matrix(q / norm)
 
 
-def _continuous_euler(R: torch.Tensor) -> np.ndarray:
-    """``(T, J, 3)`` :data:`CHANNEL_ORDER` angles of ``R (T, J, 3, 3)``, each frame's
-    triple (of its two, shifted by whole turns) the nearest the previous frame's, so
-    that no channel jumps by a turn."""
-    angles = matrix_to_euler(R, CHANNEL_ORDER)
-    candidates = torch.stack((angles, euler_alternative(angles, CHANNEL_ORDER)), dim=-2)
-    out = angles.clone()
-    two_pi = 2 * math.pi
-    for t in range(1, R.shape[0]):
-        previous = out[t - 1][:, None, :]
-        shifted = candidates[t] + two_pi * torch.round((previous - candidates[t]) / two_pi)
-        pick = (shifted - previous).abs().sum(-1).argmin(-1)
-        out[t] = shifted[torch.arange(shifted.shape[0]), pick]
-    return out.numpy()
-
-
 def _far_face(body: DeepMimicBody) -> tuple[float, float, float]:
     """The centre of the face of ``body`` farthest from its joint, along the axis of its
     centre's largest coordinate."""
@@ -271,7 +255,8 @@ def deepmimic_to_motion(
         elif joint.kind == "revolute":
             revolute[j] = block[:, 0]
     euler_joints = [j for j in moving if j in locals_]
-    angles = _continuous_euler(torch.stack([locals_[j] for j in euler_joints], dim=1))
+    stacked = torch.stack([locals_[j] for j in euler_joints], dim=1)
+    angles = continuous_euler(stacked, CHANNEL_ORDER).numpy()
     columns: list[np.ndarray] = []
     channels: list[tuple[str, ...]] = []
     for j in moving:

@@ -114,6 +114,22 @@ def euler_alternative(angles: Tensor, order: str) -> Tensor:
     return base + flip * angles + shift
 
 
+def continuous_euler(R: Tensor, order: str) -> Tensor:
+    """``(T, ..., 3)`` Euler angles in ``order`` of a path of rotations ``R (T, ..., 3,
+    3)``: each frame's triple, of its two (:func:`euler_alternative`) shifted by whole
+    turns, the nearest the previous frame's, so that no angle jumps by a turn."""
+    angles = matrix_to_euler(R, order)
+    candidates = torch.stack((angles, euler_alternative(angles, order)), dim=-2)
+    out = angles.clone()
+    two_pi = 2 * math.pi
+    for t in range(1, R.shape[0]):
+        previous = out[t - 1].unsqueeze(-2)
+        shifted = candidates[t] + two_pi * torch.round((previous - candidates[t]) / two_pi)
+        pick = (shifted - previous).abs().sum(-1).argmin(-1, keepdim=True)
+        out[t] = torch.take_along_dim(shifted, pick[..., None], dim=-2).squeeze(-2)
+    return out
+
+
 def wrap_angle(angle: Tensor) -> Tensor:
     """Map angles to ``(-pi, pi]``. angle: ``(...)`` radians."""
     return _half_open(math.pi - torch.remainder(math.pi - angle, 2.0 * math.pi))

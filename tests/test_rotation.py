@@ -19,6 +19,7 @@ from scipy.spatial.transform import Rotation, Slerp
 
 from solver.rotation import (
     check_order,
+    continuous_euler,
     euler_alternative,
     euler_to_matrix,
     heading_angle,
@@ -553,3 +554,23 @@ def test_rotation_rates_from_differences_pass_gimbal_lock() -> None:
     angles = np.unwrap(matrix_to_euler(t64(R), "ZXY").numpy(), axis=0)
     rates = np.gradient(angles, h, axis=0, edge_order=2)
     assert np.abs(rates).max() > 10 * np.abs(omega).max()
+
+
+@pytest.mark.parametrize("order", THREE_AXIS)
+def test_continuous_euler_follows_a_path_through_the_wrap(order: str) -> None:
+    """Two joints spun two full turns about tilted axes: the angles reproduce every
+    rotation (SciPy's matrices) and step by less than a radian between frames 3 degrees
+    apart (more than the path only near gimbal lock), where the principal angles jump
+    by about 2 pi."""
+    t = torch.linspace(0.0, 4 * PI, 241, dtype=torch.float64)
+    axes = np.array([[0.3, 0.9, 0.2], [0.8, -0.1, 0.5]])
+    axes /= np.linalg.norm(axes, axis=1, keepdims=True)
+    rotvec = t.numpy()[:, None, None] * axes[None]
+    R = torch.from_numpy(Rotation.from_rotvec(rotvec.reshape(-1, 3)).as_matrix()).reshape(
+        241, 2, 3, 3
+    )
+    angles = continuous_euler(R, order)
+    assert angles.shape == (241, 2, 3)
+    torch.testing.assert_close(euler_to_matrix(angles, order), R, rtol=0, atol=1e-12)
+    assert float(angles.diff(dim=0).abs().max()) < 1.0
+    assert float(matrix_to_euler(R, order).diff(dim=0).abs().max()) > PI
