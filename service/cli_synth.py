@@ -289,8 +289,8 @@ def progress_printer(
     every: float = PROGRESS_SECONDS, clock: Callable[[], float] = time.monotonic
 ) -> Callable[[JobProgress], None]:
     """A progress callback that writes the first event and then at most one line per
-    ``every`` seconds to stderr: stage, outer and inner iteration, objective and largest
-    violation."""
+    ``every`` seconds to stderr: stage, outer and inner iteration, objective, largest
+    violation and the step's length (an SQP step no longer than its trust region)."""
     last = [-math.inf]
 
     def progress(update: JobProgress) -> None:
@@ -301,7 +301,8 @@ def progress_printer(
         p = update.progress
         typer.echo(
             f"stage {update.stage} outer {p.outer_iteration:3d} inner {p.inner_iteration:4d} "
-            f"objective {float(p.objective):12.5g} violation {float(p.max_violation):9.3g}",
+            f"objective {float(p.objective):12.5g} violation {float(p.max_violation):9.3g} "
+            f"step {float(p.step):9.3g}",
             err=True,
         )
 
@@ -324,7 +325,8 @@ def synth_command(
     """Synthesize the motion of a job spec and write it as BVH on the character's
     skeleton, in the skeleton's file units, at the spec's output_fps.
 
-    Progress (stage, outer/inner iteration, objective, max violation) goes to stderr.
+    Progress (stage, outer/inner iteration, objective, max violation, step) goes to stderr,
+    a line every 5 s.
     Exits 0 only when both stages converged; the best motion is written either way.
 
     Example: lowdim synth jump.json -o jump.bvh --report jump.report.json

@@ -101,3 +101,4 @@ def test_synth_progress_prints_a_line_every_few_seconds(capsys: pytest.CaptureFi
     lines = capsys.readouterr().err.splitlines()
     assert [line.split()[5] for line in lines] == ["1", "4", "6", "7"]
     assert lines[0].startswith("stage 2 outer   1 inner    1 objective")
+    assert lines[0].split()[-2:] == ["step", "0.01"]
