@@ -33,7 +33,7 @@ from dataclasses import dataclass
 import numpy as np
 import torch
 
-from solver.bvh import DEFAULT_LIMITS, BVHError, BVHLimits
+from solver.bvh import DEFAULT_LIMITS, BVHError, BVHLimits, read_limited
 from solver.motion import Motion
 from solver.rotation import continuous_euler, euler_to_matrix
 from solver.skeleton import EndSite, Skeleton
@@ -456,15 +456,6 @@ def asf_to_motion(skeleton: ASFSkeleton, values: dict[str, np.ndarray], fps: flo
     )
 
 
-def _read(path: str | os.PathLike[str], limits: BVHLimits) -> bytes:
-    try:
-        with open(path, "rb") as handle:
-            raw = handle.read(limits.max_bytes + 1)
-    except (IsADirectoryError, FileNotFoundError, PermissionError) as exc:
-        raise ASFError(f"cannot read: {exc.strerror}", source=os.fspath(path)) from None
-    return raw
-
-
 def read_asf_amc(
     asf_path: str | os.PathLike[str],
     amc_path: str | os.PathLike[str],
@@ -473,6 +464,8 @@ def read_asf_amc(
 ) -> Motion:
     """The motion of an AMC file on the skeleton of an ASF file, at ``fps`` frames per
     second (AMC files do not say; CMU's are 120 unless the database README says other)."""
-    skeleton = parse_asf(_read(asf_path, limits), os.fspath(asf_path), limits)
-    values = parse_amc(_read(amc_path, limits), skeleton, os.fspath(amc_path), limits)
+    skeleton = parse_asf(read_limited(asf_path, limits, ASFError), os.fspath(asf_path), limits)
+    values = parse_amc(
+        read_limited(amc_path, limits, ASFError), skeleton, os.fspath(amc_path), limits
+    )
     return asf_to_motion(skeleton, values, fps)

@@ -390,13 +390,22 @@ def read_bvh(
     limits: BVHLimits = DEFAULT_LIMITS,
 ) -> Motion:
     """Read a BVH file; see :func:`parse_bvh`. Errors are :class:`BVHError`."""
-    path = Path(path)
+    raw = read_limited(path, limits)
+    return parse_bvh(raw, length_unit=length_unit, source=os.fspath(path), limits=limits)
+
+
+def read_limited(
+    path: str | os.PathLike[str],
+    limits: BVHLimits = DEFAULT_LIMITS,
+    error: type[BVHError] = BVHError,
+) -> bytes:
+    """A motion file's bytes, at most one past ``limits.max_bytes`` (so that the parser
+    can refuse it as too large); a file that cannot be opened raises ``error``."""
     try:
-        with path.open("rb") as handle:
-            raw = handle.read(limits.max_bytes + 1)
+        with open(path, "rb") as handle:
+            return handle.read(limits.max_bytes + 1)
     except OSError as exc:
-        raise BVHError(f"cannot read file: {exc.strerror or exc}", None, str(path)) from None
-    return parse_bvh(raw, length_unit=length_unit, source=str(path), limits=limits)
+        raise error(f"cannot read file: {exc.strerror or exc}", None, os.fspath(path)) from None
 
 
 def _fmt(value: float, digits: int) -> str:

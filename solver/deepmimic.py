@@ -37,7 +37,7 @@ from typing import Any, Literal
 import numpy as np
 import torch
 
-from solver.bvh import DEFAULT_LIMITS, BVHError, BVHLimits
+from solver.bvh import DEFAULT_LIMITS, BVHError, BVHLimits, read_limited
 from solver.motion import Motion
 from solver.rotation import continuous_euler, quaternion_to_matrix
 from solver.skeleton import EndSite, Skeleton
@@ -291,14 +291,6 @@ def deepmimic_to_motion(
     return Motion(skeleton, np.concatenate(columns, axis=1).reshape(T, -1), frame_time)
 
 
-def _read(path: str | os.PathLike[str], limits: BVHLimits) -> bytes:
-    try:
-        with open(path, "rb") as handle:
-            return handle.read(limits.max_bytes + 1)
-    except (IsADirectoryError, FileNotFoundError, PermissionError) as exc:
-        raise DeepMimicError(f"cannot read: {exc.strerror}", source=os.fspath(path)) from None
-
-
 def read_deepmimic(
     motion_path: str | os.PathLike[str],
     character_path: str | os.PathLike[str],
@@ -306,7 +298,11 @@ def read_deepmimic(
 ) -> Motion:
     """The motion of a DeepMimic motion file on the skeleton of its character file
     (``humanoid3d.txt``), in metres and radians at the file's frame time."""
-    joints = parse_character(_read(character_path, limits), os.fspath(character_path), limits)
+    joints = parse_character(
+        read_limited(character_path, limits, DeepMimicError), os.fspath(character_path), limits
+    )
     source = os.fspath(motion_path)
-    frame_time, values = parse_deepmimic_motion(_read(motion_path, limits), joints, source, limits)
+    frame_time, values = parse_deepmimic_motion(
+        read_limited(motion_path, limits, DeepMimicError), joints, source, limits
+    )
     return deepmimic_to_motion(joints, frame_time, values, source)
