@@ -3,8 +3,9 @@
 Run as ``python -m bench.stage2 [SPEC] [--stage1 FILE] [--iterations N] [--inner N]``
 (``make bench-stage2``; SPEC defaults to ``examples/jump_forward_2s.json``). Stage 1 is
 solved as ``lowdim synth`` solves it and saved to ``--stage1`` (default
-``bench/results/stage1.pt``: its unknowns, multipliers and penalties), or read from
-there when the file exists, so that two versions of stage 2 start from one point;
+``bench/results/stage1.pt``: its unknowns, multipliers and penalties; with ``--finish``
+after its SQP finish, as ``lowdim synth`` leaves it), or read from there when the file
+exists, so that two versions of stage 2 start from one point;
 ``--save FILE`` keeps stage 2's end the same way.
 Prints and writes ``bench/results/stage2.json``: per stage status, iterations,
 objective, largest violation, stationarity, wall time, the subproblems' ends and the
@@ -25,8 +26,11 @@ from bench.common import RESULTS, single_thread_database, single_thread_machine,
 from schemas.spec import JobSpec
 from solver.optimizer import MinimizeResult, OptimizerOptions, WarmStart
 from solver.problem import Problem, build_problem, stack_problems
+from solver.sqp import SQPOptions
 from solver.synthesis import (
     StageEvaluator,
+    better_end,
+    finish_stage,
     solve_stage,
     stage_options,
     unknown_scale,
@@ -61,17 +65,68 @@ def save_end(path: Path, report: dict[str, object], result: MinimizeResult) -> N
 
 
 def stage_one(
-    problem: Problem, path: Path, options: OptimizerOptions
+    problem: Problem, path: Path, options: OptimizerOptions, finish: bool = False
 ) -> tuple[dict[str, object], torch.Tensor, WarmStart]:
-    """Stage 1's end: read from ``path``, or solved and saved there."""
+    """Stage 1's end: read from ``path``, or solved (with ``finish``, then its SQP
+    finish, taken where :func:`solver.synthesis.better_end` says so) and saved there."""
     if path.exists():
         saved = torch.load(path, weights_only=False)
         return saved["summary"], saved["x"], saved["warm"]
     started = time.perf_counter()
     result = solve_stage(problem, 1, problem.initial.clone(), options)
+    if finish:
+        result = finished(problem, result, options)
     report = summary(problem, 1, result, time.perf_counter() - started)
     save_end(path, report, result)
     return report, result.x.detach(), result.warm_start()
+
+
+def finished(problem: Problem, result: MinimizeResult, options: OptimizerOptions) -> MinimizeResult:
+    """``result`` with stage 1's SQP finish in place of its unknowns where the finish's
+    end is better; the multipliers stay the augmented Lagrangian's, as stage 2 gets
+    them in :func:`solver.synthesis.solve_batch`."""
+    scale = options.variable_scale
+    if isinstance(scale, torch.Tensor):
+        job_scale = scale[0]
+    else:
+        job_scale = torch.full_like(result.x[0], 1.0 if scale is None else scale)
+    solver = problem.spec.solver
+    finish = finish_stage(
+        problem,
+        1,
+        result.x[0],
+        job_scale,
+        float(result.objective_scale[0]),
+        (result.multipliers_eq[0], result.multipliers_ineq[0]),
+        SQPOptions(
+            tolerance_stationarity=solver.optimality_tolerance,
+            tolerance_feasibility=solver.feasibility_tolerance,
+            max_iterations=solver.sqp_iterations,
+        ),
+    )
+    print(
+        f"stage 1 finish: {finish.status} after {finish.iterations} iterations, "
+        f"{finish.wall_time:.0f} s, stationarity {finish.stationarity:.3g}"
+    )
+    if not better_end(
+        finish,
+        float(result.fun[0]),
+        float(result.max_violation[0]),
+        solver.feasibility_tolerance,
+        float(result.objective_scale[0]),
+    ):
+        return result
+
+    def one(value: float) -> torch.Tensor:
+        return torch.tensor([value], dtype=torch.float64)
+
+    return replace(
+        result,
+        x=torch.from_numpy(finish.x * job_scale.numpy())[None],
+        fun=one(finish.fun / float(result.objective_scale[0])),
+        max_violation=one(finish.max_violation),
+        stationarity=one(finish.stationarity),
+    )
 
 
 def main() -> None:
@@ -81,13 +136,16 @@ def main() -> None:
     parser.add_argument("--iterations", type=int, default=3000, help="stage 2's limit")
     parser.add_argument("--inner", type=int, default=None, help="iterations per subproblem")
     parser.add_argument("--save", type=Path, default=None, help="stage 2's end to this file")
+    parser.add_argument(
+        "--finish", action="store_true", help="stage 1 with its SQP finish, as lowdim synth"
+    )
     args = parser.parse_args()
     db = single_thread_database()
     spec = JobSpec.model_validate_json(args.spec.read_text(encoding="utf-8"))
     problem = stack_problems([build_problem(db, spec)])
     scale = unknown_scale(problem) if spec.solver.scale_unknowns else None
     options = replace(stage_options(problem), variable_scale=scale, record_history=True)
-    first, x, warm = stage_one(problem, args.stage1, options)
+    first, x, warm = stage_one(problem, args.stage1, options, args.finish)
     second_options = replace(
         options,
         max_iterations=args.iterations,

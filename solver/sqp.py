@@ -133,8 +133,11 @@ class SQPOptions:
 @dataclass(frozen=True)
 class SQPIterate:
     """One iteration, as given to the callback: the linearizations so far, ``f``, the
-    largest violation, the stationarity, the step's ``|d|_inf``, the trust radius and
-    the penalty ``nu``."""
+    largest violation, the stationarity, the step's ``|d|_inf``, the trust radius, the
+    penalty ``nu``, the ``sigma`` the step's model added across the constraints
+    (:func:`convexified`: 0 where it flipped eigenvalues instead, or without an exact
+    Hessian) and how many programs the step solved for penalties and regions (1: the
+    first was accepted)."""
 
     iteration: int
     objective: float
@@ -143,6 +146,8 @@ class SQPIterate:
     step: float
     radius: float
     penalty: float
+    sigma: float = 0.0
+    programs: int = 1
 
 
 @dataclass(frozen=True)
@@ -568,7 +573,7 @@ def sl1qp(
                 else Status.MAX_ITERATIONS
             )
             break
-        step, radius, nu, infeasible = outcome
+        step, radius, nu, infeasible, programs = outcome
         if infeasible:
             status = Status.INFEASIBLE
             break
@@ -597,6 +602,8 @@ def sl1qp(
                     float(np.abs(step.d).max(initial=0.0)),
                     radius,
                     nu,
+                    model.sigma,
+                    programs,
                 )
             )
     return SQPResult(
@@ -667,16 +674,18 @@ def _penalty_too_small(
 
 def _trust_region_step(
     model: _Model, values: Values, radius: float, nu: float, options: SQPOptions
-) -> tuple[_Step, float, float, bool] | None:
-    """An accepted step with the next radius and penalty, and whether the point is
-    locally infeasible; None when the region shrank to nothing or no step lowers the
-    merit function."""
+) -> tuple[_Step, float, float, bool, int] | None:
+    """An accepted step with the next radius and penalty, whether the point is locally
+    infeasible and how many programs it took; None when the region shrank to nothing or
+    no step lowers the merit function."""
     lin, x = model.lin, model.x
+    programs = 0
     while radius > 1e-12 * max(1.0, float(np.abs(x).max(initial=0.0))):
         step = _solve_program(model, radius, nu)
+        programs += 1
         grow, infeasible = _penalty_too_small(model, radius, nu, step, options)
         if infeasible:
-            return step, radius, nu, True
+            return step, radius, nu, True, programs
         if grow and nu < options.max_penalty:
             nu = min(max(2.0 * step.largest, 2.0 * nu), options.max_penalty)
             continue
@@ -687,7 +696,7 @@ def _trust_region_step(
             # raise the merit function beyond rounding (a program solved inexactly, at
             # a penalty of 1e10, once took HS 13 from f = 1 + 3e-7 to 1.96).
             if _merit(values, x + step.d, nu)[0] <= phi + 1e-12 * max(1.0, abs(phi)):
-                return step, radius, nu, False
+                return step, radius, nu, False, programs
             return None
         ratio, c_eq_d, c_in_d = _ratio(values, x, step.d, step.predicted, phi, nu)
         if ratio < ACCEPT and np.isfinite(c_eq_d).all() and np.isfinite(c_in_d).all():
@@ -708,7 +717,7 @@ def _trust_region_step(
         if ratio >= ACCEPT:
             if ratio > GROW and length >= 0.9 * radius:
                 radius = min(2.0 * radius, options.max_radius)
-            return step, radius, nu, False
+            return step, radius, nu, False, programs
         radius = 0.25 * length
     return None
 

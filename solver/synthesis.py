@@ -481,7 +481,7 @@ def _finish_stage(
             None if on_progress is None else _sqp_progress(on_progress, job, result),
         )
         end = finish.x * job_scale.numpy()
-        taken = _better_end(
+        taken = better_end(
             finish,
             float(result.fun[job]),
             float(result.max_violation[job]),
@@ -505,7 +505,7 @@ def _job_options(problem: Problem, stops: _Stops, job: int) -> SQPOptions:
     )
 
 
-def _better_end(
+def better_end(
     finish: SQPResult, fun: float, violation: float, tolerance: float, f_scale: float
 ) -> bool:
     """Whether the SQP's end beats the augmented Lagrangian's (``fun``, ``violation``):

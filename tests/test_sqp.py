@@ -13,7 +13,14 @@ import torch
 from torch import Tensor
 
 from solver.optimizer import Status
-from solver.sqp import SQPOptions, SQPResult, damped_bfgs, linearization_of, sl1qp
+from solver.sqp import (
+    SQPIterate,
+    SQPOptions,
+    SQPResult,
+    damped_bfgs,
+    linearization_of,
+    sl1qp,
+)
 from tests.hock_schittkowski import PROBLEMS, HSProblem
 from tests.test_optimizer import reference_solutions_of
 
@@ -179,6 +186,29 @@ def test_cancellation_and_iteration_limit() -> None:
     limited = solve(problem, max_iterations=2)
     assert limited.status is Status.MAX_ITERATIONS
     assert limited.iterations == 2
+
+
+def test_the_callback_counts_the_programs_a_rejected_step_took() -> None:
+    """``min x^4 / 4`` from 3 with ``B = 1`` and a region of 100: the first program's
+    step to -24 and the next (region 6.75) to -3.75 raise ``f``; the third (region
+    27 / 16) reaches 1.31, accepted. Later steps are reported one by one."""
+    linearize, values = linearization_of(lambda x: x[:, 0] ** 4 / 4)
+    bound = np.full(1, math.inf)
+    seen: list[SQPIterate] = []
+    result = sl1qp(
+        linearize,
+        values,
+        np.array([3.0]),
+        -bound,
+        bound,
+        SQPOptions(initial_radius=100.0, max_iterations=5),
+        callback=seen.append,
+    )
+    assert [it.iteration for it in seen] == list(range(2, result.iterations + 1))
+    assert seen[0].programs == 3
+    assert seen[0].step == pytest.approx(27 / 16)
+    assert seen[0].objective == pytest.approx((3 - 27 / 16) ** 4 / 4)
+    assert all(it.programs >= 1 and it.sigma == 0.0 for it in seen)
 
 
 def test_damped_bfgs_stays_positive_definite() -> None:
