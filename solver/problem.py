@@ -1366,7 +1366,9 @@ def _flight_side_rates(
     """``(B, 2, R, 3)`` the joints' relative angular velocities at a flight's lift-off
     and touchdown samples ``nodes[0]``, ``nodes[-1]`` from one-sided differences over the
     flight's own samples (the trajectory's are the stances')."""
-    tau = problem.times.numpy()
+    # Not .numpy(): under torch.func's transforms (the finish's Jacobians) no tensor
+    # hands out its storage.
+    tau = np.asarray(problem.times.tolist())
     rates = []
     for ends, at in ((nodes[:3], nodes[0]), (nodes[-3:], nodes[-1])):
         weights = torch.tensor(

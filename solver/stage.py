@@ -7,7 +7,6 @@ from __future__ import annotations
 
 import numpy as np
 import torch
-import torch.autograd.forward_ad as fwad
 from torch import Tensor
 
 from solver.constraints import Constraints, constraints
@@ -28,10 +27,14 @@ from solver.sqp import Linearization
 # heel lifts), enough for a quadratic model.
 HESSIAN_STEP = 1e-6
 
-# Copies of a job evaluated in one pass for its derivatives. All 224 of the 2 s jump at
-# once took 1.25 times the CPU time of 32 at a time (15 s against 12 s for the
-# Jacobians; 16 and 64 took 12-14 s).
+# Copies of a job evaluated in one reverse pass for the Hessian's gradients. All 224 of
+# the 2 s jump at once took 1.25 times the CPU time of 32 at a time.
 COPIES_PER_PASS = 32
+
+# Tangents carried by one vectorized forward-mode pass for the Jacobians. On the 2 s
+# jump's 224 unknowns, beside two solves: 10.7-10.9 s at 56 or 112, 13.7 s at 32,
+# 14.9 s all at once.
+TANGENTS_PER_PASS = 64
 
 
 class StageEvaluator:
@@ -78,12 +81,17 @@ class StageLinearization:
     objective times ``f_scale`` (its objective scale), the constraints in their own units,
     so that the tolerances mean what they mean to :func:`solver.optimizer.minimize`.
 
-    Derivatives come from batches of copies of the job through the problem's own batch
-    dimension, ``COPIES_PER_PASS`` at a time: the Jacobians from forward-mode passes
-    (copy ``i`` carries the tangent of unknown ``i``), the Lagrangian's Hessian from
-    reverse passes over copies moved by ``HESSIAN_STEP`` along each unknown (forward
-    differences of the gradient). Either costs about ``N`` evaluations: 9-12 s for the 2 s
-    jump's 224 unknowns on one thread.
+    The Jacobians come from ``torch.func.jvp`` vectorized by ``torch.func.vmap`` over the
+    unknowns' tangents, ``TANGENTS_PER_PASS`` to a pass: the values are computed once a
+    pass and only the tangents are batched. (Forward-mode passes over copies of the job,
+    one tangent a copy, recomputed the values in every copy and carried a zero tangent for
+    every constant of the problem: 1148 of the 51,562 operations of a 32-copy pass went to
+    products with such tangents, whose shapes torch works out by Python meta kernels;
+    16.7 s against 10.8 s for the 2 s jump, beside two solves.) The Lagrangian's Hessian
+    comes from reverse passes over ``COPIES_PER_PASS`` copies of the job (its own batch
+    dimension), moved by ``HESSIAN_STEP`` along each unknown: forward differences of the
+    gradient, 9-12 s for the 2 s jump's 224 unknowns on one thread. (The exact Hessian by
+    ``torch.func.jacfwd`` of ``torch.func.grad`` took 47 s against 12.6 s.)
     """
 
     def __init__(self, problem: Problem, stage: int, scale: Tensor, f_scale: float) -> None:
@@ -109,11 +117,16 @@ class StageLinearization:
 
     def linearize(self, z: np.ndarray) -> Linearization:
         """Values, gradient and Jacobians at ``z``."""
-        x = self.to_x(z)
-        passes = [self._tangents(x, chunk) for chunk in self._chunks()]
-        total, eq, ineq = passes[0][0]
-        derivatives = zip(*(t for _, t in passes), strict=True)
-        grad, j_eq, j_ineq = (torch.cat(parts) for parts in derivatives)
+        point = torch.from_numpy(np.asarray(z, dtype=np.float64))
+
+        def along(tangent: Tensor) -> tuple[tuple[Tensor, ...], tuple[Tensor, ...]]:
+            pushed = torch.func.jvp(self._stage_values, (point,), (tangent,))
+            return pushed[0], pushed[1]
+
+        tangents = torch.eye(point.shape[0], dtype=torch.float64)
+        values, derivatives = torch.func.vmap(along, chunk_size=TANGENTS_PER_PASS)(tangents)
+        total, eq, ineq = (v[0] for v in values)
+        grad, j_eq, j_ineq = derivatives
         return Linearization(
             fun=float(total) * self.f_scale,
             grad=grad.numpy() * self.f_scale,
@@ -141,24 +154,11 @@ class StageLinearization:
     def _batch(self, size: int) -> Problem:
         return self.copies if size == self.copies.jobs else stack_problems([self.problem] * size)
 
-    def _tangents(
-        self, x: Tensor, chunk: slice
-    ) -> tuple[tuple[Tensor, Tensor, Tensor], tuple[Tensor, Tensor, Tensor]]:
-        """The values ``(f, c_E (m_E,), c_I (m_I,))`` at ``x (1, N)`` and their
-        derivatives ``(k,)``, ``(k, m_E)``, ``(k, m_I)`` along the ``k`` unknowns of
-        ``chunk``, by one forward-mode pass over ``k`` copies."""
-        tangents = torch.diag(self.scale)[chunk]
-        k = tangents.shape[0]
-        with fwad.dual_level():
-            dual = fwad.make_dual(x.expand(k, -1).clone(), tangents)  # type: ignore[no-untyped-call]
-            _, _, terms, cons = StageEvaluator(self._batch(k), self.stage).evaluate(dual)
-            unpacked = [
-                fwad.unpack_dual(v)  # type: ignore[no-untyped-call]
-                for v in (terms.total, cons.eq, cons.ineq)
-            ]
-        total, eq, ineq = (u.primal[0].detach() for u in unpacked)
-        d_total, d_eq, d_ineq = (u.tangent.detach() for u in unpacked)
-        return (total, eq, ineq), (d_total, d_eq, d_ineq)
+    def _stage_values(self, z: Tensor) -> tuple[Tensor, Tensor, Tensor]:
+        """``(f, c_E (m_E,), c_I (m_I,))`` at ``z (N,)``, differentiable."""
+        x = (z * self.scale)[None]
+        _, _, terms, cons = StageEvaluator(self.problem, self.stage).evaluate(x)
+        return terms.total[0], cons.eq[0], cons.ineq[0]
 
     def _lagrangian_gradients(
         self, points: np.ndarray, lam: np.ndarray, mu: np.ndarray

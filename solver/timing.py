@@ -171,7 +171,8 @@ def key_rows(
     B, P = durations.shape[0], len(key_times)
     rows, taus = [], []
     for b in range(B):
-        d = durations[b].detach().numpy()
+        # Not .numpy(): under torch.func's transforms no tensor hands out its storage.
+        d = np.asarray(durations[b].detach().tolist())
         star = np.clip(nominal_times(key_times, bounds, d), 0.0, bounds[-1])
         warp = warp_matrices(bounds, star)
         clock = torch.tensor(warp.clock, dtype=dtype)  # (P, phases)

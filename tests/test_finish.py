@@ -102,8 +102,8 @@ def test_derivatives_match_central_differences(
 def test_passes_of_a_few_copies_give_the_one_pass_derivatives(
     problem: Problem, linearization: StageLinearization, monkeypatch: pytest.MonkeyPatch
 ) -> None:
-    """Derivatives taken 9 copies to a pass (the last pass shorter) equal those of one
-    pass over every unknown."""
+    """Derivatives taken 9 tangents or copies to a pass (the last pass shorter) equal
+    those of one pass over every unknown."""
     import solver.stage
 
     rng = np.random.default_rng(2)
@@ -112,9 +112,11 @@ def test_passes_of_a_few_copies_give_the_one_pass_derivatives(
     _, c_eq, c_in = linearization.values(z)
     lam, mu = rng.normal(size=c_eq.shape), rng.uniform(size=c_in.shape)
     monkeypatch.setattr(solver.stage, "COPIES_PER_PASS", n)
+    monkeypatch.setattr(solver.stage, "TANGENTS_PER_PASS", n)
     whole = StageLinearization(problem, 2, linearization.scale, linearization.f_scale)
     one = whole.linearize(z), whole.lagrangian_hessian(z, lam, mu)
     monkeypatch.setattr(solver.stage, "COPIES_PER_PASS", 9)
+    monkeypatch.setattr(solver.stage, "TANGENTS_PER_PASS", 9)
     assert n % 9 != 0
     few = StageLinearization(problem, 2, linearization.scale, linearization.f_scale)
     several = few.linearize(z), few.lagrangian_hessian(z, lam, mu)
