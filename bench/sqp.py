@@ -7,7 +7,7 @@ Run as ``python -m bench.sqp STAGE1.pt [END.pt] [--stage 1|2] [--iterations N]
 too). Runs :func:`solver.synthesis.finish_stage` (Sl1QP, :mod:`solver.sqp`) with the
 saved multipliers and prints one line per iteration: objective (unscaled), largest
 violation, stationarity, step, trust radius, penalty, the Hessian's added ``sigma``,
-the programs the step solved, seconds. One torch thread.
+the programs the step solved, its decrease ratio, seconds. One torch thread.
 """
 
 from __future__ import annotations
@@ -53,7 +53,7 @@ def main() -> None:
             f"{it.iteration:3d} objective {it.objective / f_scale:10.4f} violation "
             f"{it.max_violation:9.3g} stationarity {it.stationarity:9.3g} step {it.step:8.3g} "
             f"radius {it.radius:8.3g} penalty {it.penalty:8.3g} sigma {it.sigma:8.3g} "
-            f"programs {it.programs:2d} "
+            f"programs {it.programs:2d} ratio {it.ratio:6.3f} "
             f"{time.perf_counter() - started:6.0f} s",
             flush=True,
         )

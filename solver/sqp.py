@@ -136,8 +136,9 @@ class SQPIterate:
     largest violation, the stationarity, the step's ``|d|_inf``, the trust radius, the
     penalty ``nu``, the ``sigma`` the step's model added across the constraints
     (:func:`convexified`: 0 where it flipped eigenvalues instead, or without an exact
-    Hessian) and how many programs the step solved for penalties and regions (1: the
-    first was accepted)."""
+    Hessian), how many programs the step solved for penalties and regions (1: the first
+    was accepted) and its ratio of the merit function's actual decrease to the model's
+    (nan where the model saw nothing to gain)."""
 
     iteration: int
     objective: float
@@ -148,6 +149,7 @@ class SQPIterate:
     penalty: float
     sigma: float = 0.0
     programs: int = 1
+    ratio: float = math.nan
 
 
 @dataclass(frozen=True)
@@ -573,7 +575,7 @@ def sl1qp(
                 else Status.MAX_ITERATIONS
             )
             break
-        step, radius, nu, infeasible, programs = outcome
+        step, radius, nu, infeasible, programs, ratio = outcome
         if infeasible:
             status = Status.INFEASIBLE
             break
@@ -604,6 +606,7 @@ def sl1qp(
                     nu,
                     model.sigma,
                     programs,
+                    ratio,
                 )
             )
     return SQPResult(
@@ -674,10 +677,10 @@ def _penalty_too_small(
 
 def _trust_region_step(
     model: _Model, values: Values, radius: float, nu: float, options: SQPOptions
-) -> tuple[_Step, float, float, bool, int] | None:
+) -> tuple[_Step, float, float, bool, int, float] | None:
     """An accepted step with the next radius and penalty, whether the point is locally
-    infeasible and how many programs it took; None when the region shrank to nothing or
-    no step lowers the merit function."""
+    infeasible, how many programs it took and its decrease ratio; None when the region
+    shrank to nothing or no step lowers the merit function."""
     lin, x = model.lin, model.x
     programs = 0
     while radius > 1e-12 * max(1.0, float(np.abs(x).max(initial=0.0))):
@@ -685,7 +688,7 @@ def _trust_region_step(
         programs += 1
         grow, infeasible = _penalty_too_small(model, radius, nu, step, options)
         if infeasible:
-            return step, radius, nu, True, programs
+            return step, radius, nu, True, programs, math.nan
         if grow and nu < options.max_penalty:
             nu = min(max(2.0 * step.largest, 2.0 * nu), options.max_penalty)
             continue
@@ -696,7 +699,7 @@ def _trust_region_step(
             # raise the merit function beyond rounding (a program solved inexactly, at
             # a penalty of 1e10, once took HS 13 from f = 1 + 3e-7 to 1.96).
             if _merit(values, x + step.d, nu)[0] <= phi + 1e-12 * max(1.0, abs(phi)):
-                return step, radius, nu, False, programs
+                return step, radius, nu, False, programs, math.nan
             return None
         ratio, c_eq_d, c_in_d = _ratio(values, x, step.d, step.predicted, phi, nu)
         if ratio < ACCEPT and np.isfinite(c_eq_d).all() and np.isfinite(c_in_d).all():
@@ -717,7 +720,7 @@ def _trust_region_step(
         if ratio >= ACCEPT:
             if ratio > GROW and length >= 0.9 * radius:
                 radius = min(2.0 * radius, options.max_radius)
-            return step, radius, nu, False, programs
+            return step, radius, nu, False, programs, ratio
         radius = 0.25 * length
     return None
 

@@ -209,6 +209,10 @@ def test_the_callback_counts_the_programs_a_rejected_step_took() -> None:
     assert seen[0].step == pytest.approx(27 / 16)
     assert seen[0].objective == pytest.approx((3 - 27 / 16) ** 4 / 4)
     assert all(it.programs >= 1 and it.sigma == 0.0 for it in seen)
+    # f falls from 20.25 to 0.74 where the model f - g d + d^2 / 2 predicted 44.2.
+    assert seen[0].ratio == pytest.approx(
+        (81 / 4 - (3 - 27 / 16) ** 4 / 4) / (27 * 27 / 16 - (27 / 16) ** 2 / 2)
+    )
 
 
 def test_damped_bfgs_stays_positive_definite() -> None:
