@@ -65,8 +65,9 @@ class SegmentSpec:
 
     kind: key of :data:`DE_LEVA`; joint: the joint that carries it; start, end: rest-pose
     points, the segment's endpoints with de Leva's centre-of-mass fraction measured from
-    ``start``. A point is a joint name (its origin), ``"end:J"`` (J's first end site) or
-    ``"mid:A,B"`` (the midpoint of two joint origins). share: fraction of the row's mass.
+    ``start``. A point is a joint name (its origin), ``"end:J"`` (J's first end site),
+    ``"mid:A,B"`` (the midpoint of two joint origins) or ``"along:P,Q,F"`` (``P + F (Q -
+    P)`` for points P and Q). share: fraction of the row's mass.
     """
 
     kind: str
@@ -199,6 +200,40 @@ BODY_LAYOUTS: dict[str, tuple[SegmentSpec, ...]] = {
 # The ASF/AMC originals have the joints of the ASF-named BVH release.
 BODY_LAYOUTS["cmu-asf-amc"] = BODY_LAYOUTS["cmu-asf-bvh"]
 
+# de Leva's (male) hand length, wrist to third metacarpale, over his forearm length,
+# elbow to wrist: 8.62 / 26.89 cm. The DeepMimic hand is fixed to the forearm and has
+# no point of its own beyond the wrist.
+HAND_PER_FOREARM = 8.62 / 26.89
+
+
+def _humanoid3d_limbs(side: str) -> list[SegmentSpec]:
+    """One side of the DeepMimic humanoid3d: revolute elbows and knees, the hand fixed to
+    the forearm (carried by the elbow, from the wrist's end site on along the forearm)."""
+    s = side
+    wrist = f"end:{s}_elbow"
+    return [
+        SegmentSpec("upper_arm", f"{s}_shoulder", f"{s}_shoulder", f"{s}_elbow"),
+        SegmentSpec("forearm", f"{s}_elbow", f"{s}_elbow", wrist),
+        SegmentSpec("hand", f"{s}_elbow", wrist, f"along:{s}_elbow,{wrist},{1 + HAND_PER_FOREARM}"),
+        SegmentSpec("thigh", f"{s}_hip", f"{s}_hip", f"{s}_knee"),
+        SegmentSpec("shank", f"{s}_knee", f"{s}_knee", f"{s}_ankle"),
+        SegmentSpec("foot", f"{s}_ankle", f"{s}_ankle", f"end:{s}_ankle"),
+    ]
+
+
+# The humanoid3d's pelvis (its root body) reaches up to the chest joint, and its chest
+# body from there to the neck: de Leva's lower trunk on the root, his middle and upper
+# trunk on the chest, split halfway between the chest and neck joints (the xiphoid's
+# place in his proportions: upper trunk 24.3 cm, middle 21.5 cm, male).
+BODY_LAYOUTS["deepmimic-humanoid3d"] = (
+    SegmentSpec("lower_trunk", "root", "chest", "mid:left_hip,right_hip"),
+    SegmentSpec("middle_trunk", "chest", "mid:chest,neck", "chest"),
+    SegmentSpec("upper_trunk", "chest", "neck", "mid:chest,neck"),
+    SegmentSpec("head", "neck", "end:neck", "neck"),
+    *_humanoid3d_limbs("left"),
+    *_humanoid3d_limbs("right"),
+)
+
 
 @dataclass(frozen=True, eq=False)
 class Body:
@@ -239,6 +274,11 @@ def _point(name: str, origins: dict[str, FloatArray], ends: dict[str, FloatArray
     if name.startswith("mid:"):
         a, b = name[4:].split(",")
         return 0.5 * (origins[a] + origins[b])
+    if name.startswith("along:"):
+        a, b, fraction = name[6:].split(",")
+        first, second = _point(a, origins, ends), _point(b, origins, ends)
+        along: FloatArray = first + float(fraction) * (second - first)
+        return along
     if name == "head-top":
         eyes = np.stack([p for n, p in origins.items() if n.lower().endswith("eye")])
         neck = origins["neck"]

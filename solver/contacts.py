@@ -28,8 +28,8 @@ SIDES = ("left", "right")
 
 # Joint names of the feet in the skeleton conventions lowdim knows (see solver.database).
 _FOOT_NAMES = {
-    "left": ("lFoot", "lfoot", "LeftAnkle", "LeftFoot"),
-    "right": ("rFoot", "rfoot", "RightAnkle", "RightFoot"),
+    "left": ("lFoot", "lfoot", "LeftAnkle", "LeftFoot", "left_ankle"),
+    "right": ("rFoot", "rfoot", "RightAnkle", "RightFoot", "right_ankle"),
 }
 
 

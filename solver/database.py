@@ -32,6 +32,7 @@ from filelock import FileLock
 from solver.asf import read_asf_amc
 from solver.bvh import BVHError, read_bvh
 from solver.contacts import ContactPhase, contact_phases
+from solver.deepmimic import read_deepmimic
 from solver.kinematics import end_site_positions, forward_kinematics
 from solver.motion import Motion
 from solver.preprocess import continue_half_turns
@@ -95,7 +96,23 @@ CONVENTIONS: tuple[Convention, ...] = (
         CMU_ASF_UNIT,
         True,
     ),
+    # DeepMimic humanoid3d motions (JSON, read by solver.deepmimic), and BVH files
+    # written on their skeleton: metres, no T-pose.
+    Convention(
+        "deepmimic-humanoid3d",
+        "DeepMimic humanoid3d JSON clips (13 moving joints, revolute knees and elbows)",
+        frozenset({"chest", "neck", "left_hip", "left_knee", "left_ankle"}),
+        1.0,
+        False,
+    ),
 )
+DEEPMIMIC_CONVENTION = CONVENTIONS[-1]
+# DeepMimic motion files and their character: JSON with this suffix; the bytes of one
+# read to tell a character from a motion.
+DEEPMIMIC_SUFFIX = ".txt"
+CHARACTER_OPENING = 256
+# A DeepMimic clip whose stem a BVH or AMC clip has: its id is the stem with this.
+DEEPMIMIC_ID_SUFFIX = "-deepmimic"
 
 # CMU ASF/AMC originals, read by solver.asf (after the BVH conventions: a BVH file with
 # the same joint names is "cmu-asf-bvh"). Each subject's skeleton is its own ASF file.
@@ -251,9 +268,16 @@ class MotionDatabase:
         return path
 
     def clip_files(self) -> list[str]:
-        """Relative POSIX paths of every BVH and AMC file, sorted."""
+        """Relative POSIX paths of every BVH, AMC and DeepMimic motion file (a ``.txt``
+        file that is not a character, :func:`is_deepmimic_character`), sorted."""
         files = [
-            p for p in self.root.rglob("*") if p.suffix.lower() in (".bvh", ".amc") and p.is_file()
+            p
+            for p in self.root.rglob("*")
+            if p.is_file()
+            and (
+                p.suffix.lower() in (".bvh", ".amc")
+                or (p.suffix.lower() == DEEPMIMIC_SUFFIX and not is_deepmimic_character(p))
+            )
         ]
         return sorted(p.relative_to(self.root).as_posix() for p in files)
 
@@ -374,17 +398,66 @@ def paired_asf(amc: Path) -> Path:
     return skeletons[0]
 
 
+def is_deepmimic_character(path: Path) -> bool:
+    """Whether a ``.txt`` file is a DeepMimic character (a JSON object with a
+    ``Skeleton``), not a motion. Only its opening is read: a character names its
+    skeleton first."""
+    try:
+        with path.open("rb") as handle:
+            opening = handle.read(CHARACTER_OPENING)
+    except OSError:
+        return False
+    return opening.lstrip()[:1] == b"{" and b'"Skeleton"' in opening
+
+
+def paired_character(motion: Path) -> Path:
+    """The character of a DeepMimic motion file: the one character file in its folder."""
+    characters = sorted(
+        p
+        for p in motion.parent.glob("*")
+        if p.suffix.lower() == DEEPMIMIC_SUFFIX and is_deepmimic_character(p)
+    )
+    if len(characters) != 1:
+        raise ValueError(
+            f"{motion.name}: its folder must hold exactly one DeepMimic character, "
+            f"found {len(characters)}"
+        )
+    return characters[0]
+
+
+def _paired_file(path: Path) -> Path | None:
+    """The file a clip is read with: an AMC file's skeleton, a DeepMimic motion's
+    character; None for a BVH file or where there is none."""
+    suffix = path.suffix.lower()
+    try:
+        if suffix == ".amc":
+            return paired_asf(path)
+        if suffix == DEEPMIMIC_SUFFIX:
+            return paired_character(path)
+    except ValueError:
+        return None
+    return None
+
+
 def _fingerprint(path: Path) -> list[int]:
-    """Size and modification time of a clip's file (and an AMC file's skeleton)."""
+    """Size and modification time of a clip's file (and of the file it is read with)."""
     stat = path.stat()
     out = [stat.st_size, stat.st_mtime_ns]
-    if path.suffix.lower() == ".amc":
-        try:
-            asf = paired_asf(path).stat()
-            out += [asf.st_size, asf.st_mtime_ns]
-        except ValueError:
-            pass
+    paired = _paired_file(path)
+    if paired is not None:
+        other = paired.stat()
+        out += [other.st_size, other.st_mtime_ns]
     return out
+
+
+def load_deepmimic(path: Path) -> CorrectedClip:
+    """A DeepMimic motion on the character of its folder, in metres at its file's frame
+    time, its joints' half-turn flips undone."""
+    motion = read_deepmimic(path, paired_character(path))
+    repaired, flips = _without_flips(motion)
+    return CorrectedClip(
+        repaired, DEEPMIMIC_CONVENTION, flips, motion.num_frames, motion.frame_time
+    )
 
 
 def load_amc(
@@ -420,11 +493,14 @@ def _without_flips(motion: Motion) -> tuple[Motion, tuple[str, ...]]:
 def load_corrected(
     path: Path, clip_id: str, length_units: Mapping[str, float] | None = None
 ) -> CorrectedClip:
-    """Read a BVH (or AMC, :func:`load_amc`) file and apply what is known of its
+    """Read a BVH (or AMC, :func:`load_amc`, or DeepMimic, :func:`load_deepmimic`) file
+    and apply what is known of its
     convention and clip id: SI lengths, T-pose frame and the frames blended in from it
     dropped, known frame-rate errors fixed, joints' half-turn flips undone."""
     if path.suffix.lower() == ".amc":
         return load_amc(path, clip_id)
+    if path.suffix.lower() == DEEPMIMIC_SUFFIX:
+        return load_deepmimic(path)
     raw = read_bvh(path)
     convention = find_convention(raw.skeleton)
     notes: list[str] = []
@@ -481,15 +557,28 @@ def make_record(
 
 
 def _clip_ids(files: Iterable[str]) -> dict[str, str]:
-    """Clip id of each file: its stem, or ``folder/stem`` where stems collide."""
+    """Clip id of each file: its stem, or ``folder/stem`` where stems collide. A BVH or
+    AMC file keeps its stem where it collides only with DeepMimic files, which become
+    ``stem-deepmimic``: the retargets of 13_11 and 13_13 are ``13_11-deepmimic`` and
+    ``13_13-deepmimic``, and the BVH clips' ids stay what specs name (and no id of the
+    database's gets a slash, which URLs of clips could not carry)."""
     files = list(files)
-    stems: dict[str, int] = {}
+
+    def deepmimic(rel: str) -> bool:
+        return PurePosixPath(rel).suffix.lower() == DEEPMIMIC_SUFFIX
+
+    counts: dict[tuple[str, bool], int] = {}
     for rel in files:
+        key = (PurePosixPath(rel).stem, deepmimic(rel))
+        counts[key] = counts.get(key, 0) + 1
+
+    def clip_id(rel: str) -> str:
         stem = PurePosixPath(rel).stem
-        stems[stem] = stems.get(stem, 0) + 1
-    return {
-        rel: PurePosixPath(rel).stem
-        if stems[PurePosixPath(rel).stem] == 1
-        else rel.rsplit(".", 1)[0]
-        for rel in files
-    }
+        same, other = counts[(stem, deepmimic(rel))], counts.get((stem, not deepmimic(rel)), 0)
+        if same > 1:
+            return rel.rsplit(".", 1)[0]
+        if other and deepmimic(rel):
+            return f"{stem}{DEEPMIMIC_ID_SUFFIX}"
+        return stem
+
+    return {rel: clip_id(rel) for rel in files}

@@ -16,14 +16,21 @@ fixed one.
 
 In the BVH model every joint that moves becomes a joint, in the depth-first order a BVH
 file lists them, at its ``Attach`` offset with
-channels ``Zrotation Yrotation Xrotation`` (``R = Rz Ry Rx``, :mod:`solver.rotation`),
+channels ``Xrotation Yrotation Zrotation`` (``R = Rx Ry Rz``, :mod:`solver.rotation`),
 the root with ``Xposition Yposition Zposition`` before them, a revolute joint with
-``Zrotation`` alone (its angle itself). A fixed joint without children becomes an End
+a single ``Xrotation``. A fixed joint without children becomes an End
 Site of its parent at its offset (the wrists). A moving joint without children gets an
 End Site at the far face of its body, along the axis its body's centre lies on (the
 ankles: the foot box's front, 13.35 cm ahead of the ankle; the neck: the head sphere's
 top). Frame time: the first row's duration. Errors are :class:`DeepMimicError` with the
 file and, for a frame, its row (from 1).
+
+The humanoid faces +X at rest, the CMU skeletons +Z, which the rest of lowdim takes as
+forward (the feet's heel-to-toe axis, a spec's facing). So the reader turns the whole
+motion a quarter turn about the vertical, ``C = Ry(-90 deg)`` (+X to +Z): every offset
+and end site becomes ``C o``, the root's path ``C p``, every local rotation ``C R
+C^T``; then every point of the figure is ``C`` times the file's, and a revolute joint's
+axis, its own z, becomes -x: its channel is ``Xrotation`` of minus the file's angle.
 """
 
 from __future__ import annotations
@@ -42,11 +49,15 @@ from solver.motion import Motion
 from solver.rotation import continuous_euler, quaternion_to_matrix
 from solver.skeleton import EndSite, Skeleton
 
-CHANNEL_ORDER = "ZYX"  # a spherical joint's channels: R = Rz Ry Rx
+# A spherical joint's channels: R = Rx Ry Rz on the turned figure, the file's own axes
+# in the order Rz Ry Rx (flexion, twist, abduction), so that the angles pass near
+# gimbal lock where they did before the turn: decomposed Rz Ry Rx after it, the
+# handspring's left hip swung 1.8 rad in a frame.
+CHANNEL_ORDER = "XYZ"
 JointType = Literal["none", "spherical", "revolute", "fixed"]
 # Numbers of a frame row per joint type, after the row's duration.
 _WIDTH: dict[str, int] = {"none": 7, "spherical": 4, "revolute": 1, "fixed": 0}
-_ROTATIONS = ("Zrotation", "Yrotation", "Xrotation")
+_ROTATIONS = ("Xrotation", "Yrotation", "Zrotation")
 
 
 class DeepMimicError(BVHError):
@@ -233,6 +244,14 @@ def _depth_first(joints: tuple[DeepMimicJoint, ...]) -> list[int]:
     return order
 
 
+# The quarter turn about the vertical that takes the humanoid's +X (its facing) to +Z.
+TURN = np.array([[0.0, 0.0, -1.0], [0.0, 1.0, 0.0], [1.0, 0.0, 0.0]])
+
+
+def _turned(point: np.ndarray) -> tuple[float, float, float]:
+    return _point(TURN @ point)
+
+
 def deepmimic_to_motion(
     joints: tuple[DeepMimicJoint, ...], frame_time: float, values: np.ndarray, source: str = ""
 ) -> Motion:
@@ -255,35 +274,36 @@ def deepmimic_to_motion(
         elif joint.kind == "revolute":
             revolute[j] = block[:, 0]
     euler_joints = [j for j in moving if j in locals_]
-    stacked = torch.stack([locals_[j] for j in euler_joints], dim=1)
+    turn = torch.from_numpy(TURN)
+    stacked = turn @ torch.stack([locals_[j] for j in euler_joints], dim=1) @ turn.T
     angles = continuous_euler(stacked, CHANNEL_ORDER).numpy()
     columns: list[np.ndarray] = []
     channels: list[tuple[str, ...]] = []
     for j in moving:
         if joints[j].kind == "revolute":
-            columns.append(revolute[j][:, None])
-            channels.append(("Zrotation",))
+            columns.append(-revolute[j][:, None])
+            channels.append(("Xrotation",))
             continue
         if j == 0:
-            columns.append(values[:, 1:4])
+            columns.append(values[:, 1:4] @ TURN.T)
         columns.append(angles[:, euler_joints.index(j)])
         channels.append(
             ("Xposition", "Yposition", "Zposition", *_ROTATIONS) if j == 0 else _ROTATIONS
         )
     has_child = {joint.parent for joint in joints}
     end_sites = [
-        EndSite(index[joint.parent], _point(joint.attach))
+        EndSite(index[joint.parent], _turned(joint.attach))
         for joint in joints
         if joint.kind == "fixed"
     ]
     for j in moving:
         body = joints[j].body
         if j not in has_child and body is not None:
-            end_sites.append(EndSite(index[j], _far_face(body)))
+            end_sites.append(EndSite(index[j], _turned(np.array(_far_face(body)))))
     skeleton = Skeleton(
         names=tuple(joints[j].name for j in moving),
         parents=tuple(-1 if j == 0 else index[joints[j].parent] for j in moving),
-        offsets=np.array([joints[j].attach for j in moving]),
+        offsets=np.array([TURN @ joints[j].attach for j in moving]),
         channels=tuple(channels),
         end_sites=tuple(sorted(end_sites, key=lambda s: s.parent)),
         length_unit=1.0,

@@ -136,7 +136,25 @@ JOINT_ROLES: Mapping[str, Mapping[str, JointRole]] = {
         **_sided(_LIMBS_MB, ("Left", "Right")),
     },
 }
-JOINT_ROLES = {**JOINT_ROLES, "cmu-asf-amc": JOINT_ROLES["cmu-asf-bvh"]}  # the same joints
+JOINT_ROLES = {
+    **JOINT_ROLES,
+    "cmu-asf-amc": JOINT_ROLES["cmu-asf-bvh"],  # the same joints
+    # The elbows carry the fixed hands as well; no wrist to limit.
+    "deepmimic-humanoid3d": {
+        "chest": "spine",
+        "neck": "neck",
+        **_sided(
+            {
+                "{s}_hip": "hip",
+                "{s}_knee": "knee",
+                "{s}_ankle": "ankle",
+                "{s}_shoulder": "shoulder",
+                "{s}_elbow": "elbow",
+            },
+            ("left", "right"),
+        ),
+    },
+}
 
 
 @dataclass(frozen=True)

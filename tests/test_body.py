@@ -18,7 +18,12 @@ from solver.dynamics import inverse_dynamics, momentum
 from solver.ground import foot_geometry, split_ground_wrench
 from solver.kinematics import forward_kinematics
 
-CONVENTION_CLIPS = {"cgspeed-daz": "13_11", "cmu-asf-bvh": "16_01", "cmu-31": "91_46"}
+CONVENTION_CLIPS = {
+    "cgspeed-daz": "13_11",
+    "cmu-asf-bvh": "16_01",
+    "cmu-31": "91_46",
+    "deepmimic-humanoid3d": "49_04",
+}
 
 
 @pytest.fixture(scope="module")
@@ -45,7 +50,8 @@ def test_body_of_each_convention(db: MotionDatabase, convention: str) -> None:
     thighs = [
         j
         for j, n in enumerate(skeleton.names)
-        if n in ("lThigh", "rThigh", "lfemur", "rfemur", "LeftHip", "RightHip")
+        if n
+        in ("lThigh", "rThigh", "lfemur", "rfemur", "LeftHip", "RightHip", "left_hip", "right_hip")
     ]
     assert body.mass[thighs[0]] == pytest.approx(80.0 * 0.1416)
     for j in np.flatnonzero(body.mass > 0):

@@ -46,7 +46,8 @@ def test_help_lists_every_subcommand() -> None:
 def test_db_list_prints_the_database(mocap_dir: Path) -> None:
     result = runner.invoke(app, ["db", "list"])
     assert result.exit_code == 0, result.output
-    assert "38 clips" in result.output  # 35 BVH files and 3 AMC files
+    # 35 BVH files, 3 AMC files and 8 DeepMimic clips.
+    assert "46 clips" in result.output
     assert "13_11" in result.output and "double" in result.output
 
 

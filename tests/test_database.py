@@ -25,17 +25,38 @@ def db(mocap_dir: Path, tmp_path_factory: pytest.TempPathFactory) -> MotionDatab
     return MotionDatabase(mocap_dir, cache_dir=tmp_path_factory.mktemp("cache"))
 
 
-def test_every_bvh_and_amc_clip_is_indexed(db: MotionDatabase, mocap_dir: Path) -> None:
+def test_every_bvh_amc_and_deepmimic_clip_is_indexed(db: MotionDatabase, mocap_dir: Path) -> None:
     files = sorted(
         p.relative_to(mocap_dir).as_posix()
-        for pattern in ("*/*.bvh", "*/*.amc")
+        for pattern in ("*/*.bvh", "*/*.amc", "*_deepmimic/*.txt")
         for p in mocap_dir.glob(pattern)
+        if p.name != "humanoid3d.txt"
     )
     assert [r.path for r in sorted(db.index(), key=lambda r: r.path)] == files
     assert db.errors() == {}
     for record in db.index():
         assert record.contacts, record.id
         assert record.convention != "unknown"
+
+
+def test_deepmimic_clips_keep_the_bvh_clips_ids(db: MotionDatabase) -> None:
+    """The DeepMimic retargets of 13_11 and 13_13 share the BVH clips' stems: the BVH
+    clips keep them, the retargets' ids say what they are; the character is no clip."""
+    assert db.get("13_11").path == "jump_forward/13_11.bvh"
+    retarget = db.get("13_11-deepmimic")
+    assert retarget.convention == "deepmimic-humanoid3d"
+    assert retarget.fps == pytest.approx(30.0) and retarget.length_unit == 1.0
+    assert [p.label for p in retarget.contacts] == ["double", "flight", "double"]
+    assert db.get("13_13-deepmimic").path == "jump_forward_deepmimic/13_13.txt"
+    assert db.get("49_04").behavior == "leap_deepmimic"
+    assert not any("/" in r.id for r in db.index())
+    assert not any(r.path.endswith("humanoid3d.txt") for r in db.index())
+    # The same trial, retargeted: about as long, the flight about as long.
+    flights = [
+        [p.end_time - p.start_time for p in db.get(c).contacts if p.label == "flight"]
+        for c in ("13_11", "13_11-deepmimic")
+    ]
+    assert flights[1][0] == pytest.approx(flights[0][0], abs=0.07)
 
 
 def test_behaviour_labels_come_from_the_manifest(db: MotionDatabase) -> None:

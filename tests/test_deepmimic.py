@@ -23,9 +23,14 @@ def character_of(clip: Path) -> Path:
     return clip.parent / "humanoid3d.txt"
 
 
+# The reader's quarter turn about the vertical: the humanoid's +X (its facing) to +Z.
+QUARTER_TURN = Rotation.from_euler("y", -90, degrees=True)
+
+
 def scipy_positions(clip: Path) -> tuple[list[str], np.ndarray]:
     """Every joint's world position ``(T, J, 3)`` straight from the files, by SciPy:
-    position plus parent rotation times offset, rotations composed from the root."""
+    position plus parent rotation times offset, rotations composed from the root; then
+    turned as the reader turns the figure (to face +Z)."""
     joints = json.loads(character_of(clip).read_text())["Skeleton"]["Joints"]
     frames = np.array(json.loads(clip.read_text())["Frames"])
     T = frames.shape[0]
@@ -51,7 +56,8 @@ def scipy_positions(clip: Path) -> tuple[list[str], np.ndarray]:
         parent = joint["Parent"]
         positions[:, j] = positions[:, parent] + rotations[parent].apply(np.tile(offset, (T, 1)))
         rotations.append(rotations[parent] * local)
-    return [j["Name"] for j in joints], positions
+    turned = QUARTER_TURN.apply(positions.reshape(-1, 3)).reshape(positions.shape)
+    return [j["Name"] for j in joints], turned
 
 
 def test_the_database_has_convention_e_clips() -> None:
@@ -80,20 +86,23 @@ def test_the_leap_reads_as_the_database_readme_says() -> None:
     skeleton = motion.skeleton
     assert motion.num_frames == 62 and motion.frame_time == pytest.approx(1 / 30)
     assert skeleton.num_joints == 13 and skeleton.num_channels == 34
-    assert skeleton.channels[skeleton.names.index("right_knee")] == ("Zrotation",)
+    assert skeleton.channels[skeleton.names.index("right_knee")] == ("Xrotation",)
     assert skeleton.channels[0] == (
         "Xposition",
         "Yposition",
         "Zposition",
-        "Zrotation",
-        "Yrotation",
         "Xrotation",
+        "Yrotation",
+        "Zrotation",
     )
     sites = {skeleton.names[s.parent]: s.offset for s in skeleton.end_sites}
     assert sites["right_elbow"] == pytest.approx((0.0, -0.258947, 0.0))
-    # The foot box's front face, 4.5 + 17.7 / 2 cm ahead of the ankle.
-    assert sites["right_ankle"] == pytest.approx((0.1335, -0.0225, 0.0))
+    # The foot box's front face, 4.5 + 17.7 / 2 cm ahead of the ankle, ahead being +Z.
+    assert sites["right_ankle"] == pytest.approx((0.0, -0.0225, 0.1335))
     assert sites["neck"] == pytest.approx((0.0, 0.175 + 0.1025, 0.0))
+    # The right hip on the figure's right (-X when facing +Z, as in the CMU skeletons).
+    hip = skeleton.offsets[skeleton.names.index("right_hip")]
+    assert hip == pytest.approx((-0.084887, 0.0, 0.0))
 
 
 @pytest.mark.parametrize("clip", CLIPS, ids=lambda p: p.stem)

@@ -158,12 +158,15 @@ def test_a_forward_jump_query_finds_the_jumps(described: list[ClipDescription]) 
         }
     )
     top = rank_clips(query_from_spec(spec), described, k=5)
-    assert [s.clip_id for s in top[:2]] == ["13_11", "13_13"] or {s.clip_id for s in top[:2]} == {
-        "13_11",
-        "13_13",
-    }
-    assert all(s.behavior.startswith("jump") for s in top)
+    # The database's five forward jumps: 13_11 and 13_13 as BVH and as DeepMimic
+    # retargets, and 16_07.
+    assert {s.behavior for s in top} == {"jump_forward", "jump_forward_deepmimic"}
+    assert {"13_11", "13_13"} <= {s.clip_id for s in top}
     assert [s.distance for s in top] == sorted(s.distance for s in top)
+    daz = rank_clips(
+        SelectionQuery(query_from_spec(spec).phases, (0.0, 1.2), 0.0, "cgspeed-daz"), described
+    )
+    assert {s.clip_id for s in daz[:2]} == {"13_11", "13_13"}
     only = rank_clips(
         SelectionQuery(query_from_spec(spec).phases, (0.0, 1.2), 0.0, "cmu-31"), described
     )
@@ -177,7 +180,7 @@ def test_leave_one_out_precision_on_the_database(described: list[ClipDescription
         assert table[behavior].precision == table[behavior].best  # as good as possible
     assert table["jump_forward"].best == pytest.approx(0.2)  # only two forward jumps
     for row in table.values():
-        assert 0.0 <= row.precision <= row.best <= 1.0
+        assert 0.0 <= row.precision <= row.best + 1e-12 <= 1.0 + 1e-12
         assert row.precision <= row.precision_same_convention + 1e-12
 
 

@@ -112,7 +112,7 @@ def test_the_database_browser_shows_a_basis_energy_curve(page: tuple[Page, list[
     tab.click("#energy-button")
     tab.wait_for_selector("#energy-plot canvas", timeout=60_000)
     assert "d = " in tab.inner_text("#energy-note")
-    tab.locator("#clips li", has_text="13_11 jump_forward").get_by_role("button").click()
+    tab.locator("#clips li", has=tab.locator("input[value='13_11']")).get_by_role("button").click()
     tab.wait_for_function("document.querySelector('#clip-timeline').width > 0")
     tab.wait_for_timeout(300)
     tab.evaluate("document.querySelector('#database .panel').scrollTop = 0")
