@@ -38,7 +38,7 @@ from solver.motion import Motion
 from solver.preprocess import continue_half_turns
 from solver.skeleton import Skeleton
 
-INDEX_VERSION = 3
+INDEX_VERSION = 4
 CMU_ASF_UNIT = 0.0254 / 0.45  # metres per CMU ASF length unit ("length 0.45", inches)
 ASSUMED_STANDING_HEIGHT = 1.70  # metres, to guess the unit of an unknown skeleton
 

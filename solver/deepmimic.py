@@ -17,8 +17,9 @@ fixed one.
 In the BVH model every joint that moves becomes a joint, in the depth-first order a BVH
 file lists them, at its ``Attach`` offset with
 channels ``Xrotation Yrotation Zrotation`` (``R = Rx Ry Rz``, :mod:`solver.rotation`),
-the root with ``Xposition Yposition Zposition`` before them, a revolute joint with
-a single ``Xrotation``. A fixed joint without children becomes an End
+the root with ``Xposition Yposition Zposition`` before them, a revolute joint with the
+same three, its angle in ``Xrotation`` and the other two zero (lowdim's dynamics, IK
+and bases take every joint as spherical). A fixed joint without children becomes an End
 Site of its parent at its offset (the wrists). A moving joint without children gets an
 End Site at the far face of its body, along the axis its body's centre lies on (the
 ankles: the foot box's front, 13.35 cm ahead of the ankle; the neck: the head sphere's
@@ -30,7 +31,7 @@ forward (the feet's heel-to-toe axis, a spec's facing). So the reader turns the 
 motion a quarter turn about the vertical, ``C = Ry(-90 deg)`` (+X to +Z): every offset
 and end site becomes ``C o``, the root's path ``C p``, every local rotation ``C R
 C^T``; then every point of the figure is ``C`` times the file's, and a revolute joint's
-axis, its own z, becomes -x: its channel is ``Xrotation`` of minus the file's angle.
+axis, its own z, becomes -x: its ``Xrotation`` is minus the file's angle.
 """
 
 from __future__ import annotations
@@ -281,8 +282,9 @@ def deepmimic_to_motion(
     channels: list[tuple[str, ...]] = []
     for j in moving:
         if joints[j].kind == "revolute":
-            columns.append(-revolute[j][:, None])
-            channels.append(("Xrotation",))
+            angle = -revolute[j][:, None]
+            columns.append(np.concatenate([angle, np.zeros((T, 2))], axis=1))
+            channels.append(_ROTATIONS)
             continue
         if j == 0:
             columns.append(values[:, 1:4] @ TURN.T)

@@ -9,11 +9,17 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+import torch
 from scipy.spatial.transform import Rotation
 
+from schemas.spec import BasisChoice
 from solver.bvh import format_bvh, parse_bvh
+from solver.database import MotionDatabase
 from solver.deepmimic import DeepMimicError, parse_character, read_deepmimic
 from solver.kinematics import end_site_positions, forward_kinematics
+from solver.problem import build_problem
+from solver.sketch import spec_from_clip
+from solver.stage import StageEvaluator
 from tests.conftest import _mocap_dir
 
 CLIPS = sorted(p for p in _mocap_dir().glob("*_deepmimic/*.txt") if p.name != "humanoid3d.txt")
@@ -85,8 +91,13 @@ def test_the_leap_reads_as_the_database_readme_says() -> None:
     motion = read_deepmimic(clip, character_of(clip))
     skeleton = motion.skeleton
     assert motion.num_frames == 62 and motion.frame_time == pytest.approx(1 / 30)
-    assert skeleton.num_joints == 13 and skeleton.num_channels == 34
-    assert skeleton.channels[skeleton.names.index("right_knee")] == ("Xrotation",)
+    assert skeleton.num_joints == 13 and skeleton.num_channels == 42
+    knee = skeleton.names.index("right_knee")
+    assert skeleton.channels[knee] == ("Xrotation", "Yrotation", "Zrotation")
+    start = skeleton.channel_starts[knee]
+    # Revolute: about the figure's lateral axis alone.
+    assert not motion.channels[:, start + 1 : start + 3].any()
+    assert np.abs(motion.channels[:, start]).max() > 0.5
     assert skeleton.channels[0] == (
         "Xposition",
         "Yposition",
@@ -183,3 +194,18 @@ def test_bad_characters_are_refused(character: dict[str, object]) -> None:
         parse({"Type": "fixed"})
     with pytest.raises(DeepMimicError, match=r"no Skeleton\.Joints"):
         parse_character(b"{}")
+
+
+def test_a_deepmimic_jump_builds_a_problem_whose_stages_evaluate(db: MotionDatabase) -> None:
+    """The retarget of 13_11 sketched and set up in a space of the other two DeepMimic
+    forward jumps (one convention): every stage's objective and constraints are finite
+    at the initial guess, and the body is the humanoid's."""
+    record = db.get("13_11-deepmimic")
+    basis = BasisChoice(clips=["13_13-deepmimic", "16_07"], dims=6)
+    spec = spec_from_clip(db.load(record.id), record, basis, "13_13-deepmimic")
+    problem = build_problem(db, spec)
+    assert problem.body.skeleton.names[1] == "chest"
+    for stage in (1, 2):
+        _, _, terms, cons = StageEvaluator(problem, stage).evaluate(problem.initial)
+        assert torch.isfinite(terms.total).all()
+        assert torch.isfinite(cons.eq).all() and torch.isfinite(cons.ineq).all()
