@@ -494,9 +494,9 @@ def load_corrected(
     path: Path, clip_id: str, length_units: Mapping[str, float] | None = None
 ) -> CorrectedClip:
     """Read a BVH (or AMC, :func:`load_amc`, or DeepMimic, :func:`load_deepmimic`) file
-    and apply what is known of its
-    convention and clip id: SI lengths, T-pose frame and the frames blended in from it
-    dropped, known frame-rate errors fixed, joints' half-turn flips undone."""
+    and apply what is known of its convention and clip id: SI lengths, T-pose frame and
+    the frames blended in from it dropped, known frame-rate errors fixed, joints'
+    half-turn flips undone."""
     if path.suffix.lower() == ".amc":
         return load_amc(path, clip_id)
     if path.suffix.lower() == DEEPMIMIC_SUFFIX:
