@@ -5,6 +5,7 @@ end on a small jump checked by reverse-mode autograd on the stage's own function
 from __future__ import annotations
 
 from dataclasses import replace
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -182,3 +183,36 @@ def test_the_finish_improves_the_end_and_measures_it_truly(problem: Problem) -> 
     projected = torch.minimum(torch.maximum(z - grad[0] * scale[0], lower), upper) - z
     assert float(projected.abs().max()) == pytest.approx(finish.stationarity, rel=1e-8)
     assert (finish.multipliers_ineq >= -1e-9).all()
+
+
+def test_jacobians_with_open_durations_and_a_key_pose_match_reverse_mode(
+    db: MotionDatabase,
+) -> None:
+    """The straight-legged back flip with its flight's duration left open: the key
+    pose's time then moves with the durations (``solver.timing``'s rows, which read
+    the durations' values inside the Jacobians' ``vmap``); forward mode against reverse
+    mode, exact to rounding."""
+    path = Path(__file__).parent.parent / "examples" / "back_flip_88_01_straight_legs.json"
+    spec = JobSpec.model_validate_json(path.read_text(encoding="utf-8"))
+    phases = list(spec.phases)
+    phases[1] = phases[1].model_copy(update={"duration": None})
+    spec = spec.model_copy(update={"phases": phases})
+    problem = build_problem(db, spec)
+    linearization = StageLinearization(problem, 2, unknown_scale(problem)[0], 0.01)
+    z = np.clip(
+        (problem.initial[0] / linearization.scale).numpy(),
+        linearization.lower,
+        linearization.upper,
+    )
+    lin = linearization.linearize(z)
+    rng = np.random.default_rng(5)
+    x = linearization.to_x(z).requires_grad_(True)
+    _, _, terms, cons = StageEvaluator(problem, 2).evaluate(x)
+    u_eq = torch.from_numpy(rng.normal(size=lin.c_eq.shape))
+    u_in = torch.from_numpy(rng.normal(size=lin.c_ineq.shape))
+    objective = terms.total[0] * linearization.f_scale
+    (reverse,) = torch.autograd.grad(objective + cons.eq[0] @ u_eq + cons.ineq[0] @ u_in, x)
+    d = rng.normal(size=z.shape)
+    forward = lin.grad @ d + u_eq.numpy() @ (lin.j_eq @ d) + u_in.numpy() @ (lin.j_ineq @ d)
+    backward = float((reverse[0] * linearization.scale) @ torch.from_numpy(d))
+    assert forward == pytest.approx(backward, rel=1e-10)
