@@ -209,15 +209,17 @@ HAND_PER_FOREARM = 8.62 / 26.89
 def _humanoid3d_limbs(side: str) -> list[SegmentSpec]:
     """One side of the DeepMimic humanoid3d: revolute elbows and knees, the hand fixed to
     the forearm (carried by the elbow, from the wrist's end site on along the forearm)."""
-    s = side
-    wrist = f"end:{s}_elbow"
+    shoulder, elbow, hip, knee, ankle = (
+        f"{side}_{joint}" for joint in ("shoulder", "elbow", "hip", "knee", "ankle")
+    )
+    wrist = f"end:{elbow}"
     return [
-        SegmentSpec("upper_arm", f"{s}_shoulder", f"{s}_shoulder", f"{s}_elbow"),
-        SegmentSpec("forearm", f"{s}_elbow", f"{s}_elbow", wrist),
-        SegmentSpec("hand", f"{s}_elbow", wrist, f"along:{s}_elbow,{wrist},{1 + HAND_PER_FOREARM}"),
-        SegmentSpec("thigh", f"{s}_hip", f"{s}_hip", f"{s}_knee"),
-        SegmentSpec("shank", f"{s}_knee", f"{s}_knee", f"{s}_ankle"),
-        SegmentSpec("foot", f"{s}_ankle", f"{s}_ankle", f"end:{s}_ankle"),
+        SegmentSpec("upper_arm", shoulder, shoulder, elbow),
+        SegmentSpec("forearm", elbow, elbow, wrist),
+        SegmentSpec("hand", elbow, wrist, f"along:{elbow},{wrist},{1 + HAND_PER_FOREARM}"),
+        SegmentSpec("thigh", hip, hip, knee),
+        SegmentSpec("shank", knee, knee, ankle),
+        SegmentSpec("foot", ankle, ankle, f"end:{ankle}"),
     ]
 
 
