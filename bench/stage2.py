@@ -29,8 +29,7 @@ from solver.problem import Problem, build_problem, stack_problems
 from solver.sqp import SQPOptions
 from solver.synthesis import (
     StageEvaluator,
-    better_end,
-    finish_stage,
+    finish_job,
     solve_stage,
     stage_options,
     unknown_scale,
@@ -68,7 +67,7 @@ def stage_one(
     problem: Problem, path: Path, options: OptimizerOptions, finish: bool = False
 ) -> tuple[dict[str, object], torch.Tensor, WarmStart]:
     """Stage 1's end: read from ``path``, or solved (with ``finish``, then its SQP
-    finish, taken where :func:`solver.synthesis.better_end` says so) and saved there."""
+    finish, taken where :func:`solver.synthesis.finish_job` says so) and saved there."""
     if path.exists():
         saved = torch.load(path, weights_only=False)
         return saved["summary"], saved["x"], saved["warm"]
@@ -86,18 +85,13 @@ def finished(problem: Problem, result: MinimizeResult, options: OptimizerOptions
     end is better; the multipliers stay the augmented Lagrangian's, as stage 2 gets
     them in :func:`solver.synthesis.solve_batch`."""
     scale = options.variable_scale
-    if isinstance(scale, torch.Tensor):
-        job_scale = scale[0]
-    else:
-        job_scale = torch.full_like(result.x[0], 1.0 if scale is None else scale)
     solver = problem.spec.solver
-    finish = finish_stage(
+    finish, end = finish_job(
         problem,
         1,
-        result.x[0],
-        job_scale,
-        float(result.objective_scale[0]),
-        (result.multipliers_eq[0], result.multipliers_ineq[0]),
+        result,
+        0,
+        scale if isinstance(scale, torch.Tensor) else None,
         SQPOptions(
             tolerance_stationarity=solver.optimality_tolerance,
             tolerance_feasibility=solver.feasibility_tolerance,
@@ -108,13 +102,7 @@ def finished(problem: Problem, result: MinimizeResult, options: OptimizerOptions
         f"stage 1 finish: {finish.status} after {finish.iterations} iterations, "
         f"{finish.wall_time:.0f} s, stationarity {finish.stationarity:.3g}"
     )
-    if not better_end(
-        finish,
-        float(result.fun[0]),
-        float(result.max_violation[0]),
-        solver.feasibility_tolerance,
-        float(result.objective_scale[0]),
-    ):
+    if end is None:
         return result
 
     def one(value: float) -> torch.Tensor:
@@ -122,7 +110,7 @@ def finished(problem: Problem, result: MinimizeResult, options: OptimizerOptions
 
     return replace(
         result,
-        x=torch.from_numpy(finish.x * job_scale.numpy())[None],
+        x=end[None],
         fun=one(finish.fun / float(result.objective_scale[0])),
         max_violation=one(finish.max_violation),
         stationarity=one(finish.stationarity),

@@ -110,10 +110,9 @@ class StageLinearization:
 
     def values(self, z: np.ndarray) -> tuple[float, np.ndarray, np.ndarray]:
         """``(f, c_E (m_E,), c_I (m_I,))`` at ``z``."""
-        x = self.to_x(z)
         with torch.no_grad():
-            _, _, terms, cons = StageEvaluator(self.problem, self.stage).evaluate(x)
-        return float(terms.total[0]) * self.f_scale, cons.eq[0].numpy(), cons.ineq[0].numpy()
+            total, eq, ineq = self._stage_values(torch.from_numpy(np.asarray(z, np.float64)))
+        return float(total) * self.f_scale, eq.numpy(), ineq.numpy()
 
     def linearize(self, z: np.ndarray) -> Linearization:
         """Values, gradient and Jacobians at ``z``."""

@@ -469,29 +469,55 @@ def _finish_stage(
             or bool(stops()[job])
         ):
             continue
-        job_scale = torch.ones_like(x[job]) if scale is None else scale[job % scale.shape[0]]
-        finish = finish_stage(
+        finish, end = finish_job(
             problem,
             stage,
-            x[job],
-            job_scale,
-            float(result.objective_scale[job]),
-            (result.multipliers_eq[job], result.multipliers_ineq[job]),
+            result,
+            job,
+            scale,
             _job_options(problem, stops, job),
             None if on_progress is None else _sqp_progress(on_progress, job, result),
         )
-        end = finish.x * job_scale.numpy()
-        taken = better_end(
-            finish,
-            float(result.fun[job]),
-            float(result.max_violation[job]),
-            solver.feasibility_tolerance,
-            float(result.objective_scale[job]),
-        )
-        if taken:
-            x[job] = torch.from_numpy(end)
+        taken = end is not None
+        if end is not None:
+            x[job] = end
         finishes[job] = (finish, taken)
     return finishes
+
+
+def finish_job(
+    problem: Problem,
+    stage: int,
+    result: MinimizeResult,
+    job: int,
+    scale: Tensor | None,
+    options: SQPOptions,
+    callback: Callable[[SQPIterate], None] | None = None,
+) -> tuple[SQPResult, Tensor | None]:
+    """The SQP finish of job ``job`` of an augmented-Lagrangian ``result`` (its unknowns,
+    multipliers and objective scale; ``scale (B, N)`` the optimizer's variable scale, or
+    None), and its end as unknowns ``(N,)`` where :func:`_better_end` says it beats the
+    augmented Lagrangian's, else None."""
+    x = result.x[job].detach()
+    job_scale = torch.ones_like(x) if scale is None else scale[job % scale.shape[0]]
+    finish = finish_stage(
+        problem,
+        stage,
+        x,
+        job_scale,
+        float(result.objective_scale[job]),
+        (result.multipliers_eq[job], result.multipliers_ineq[job]),
+        options,
+        callback,
+    )
+    better = _better_end(
+        finish,
+        float(result.fun[job]),
+        float(result.max_violation[job]),
+        problem.spec.solver.feasibility_tolerance,
+        float(result.objective_scale[job]),
+    )
+    return finish, torch.from_numpy(finish.x * job_scale.numpy()) if better else None
 
 
 def _job_options(problem: Problem, stops: _Stops, job: int) -> SQPOptions:
@@ -505,7 +531,7 @@ def _job_options(problem: Problem, stops: _Stops, job: int) -> SQPOptions:
     )
 
 
-def better_end(
+def _better_end(
     finish: SQPResult, fun: float, violation: float, tolerance: float, f_scale: float
 ) -> bool:
     """Whether the SQP's end beats the augmented Lagrangian's (``fun``, ``violation``):
