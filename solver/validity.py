@@ -12,7 +12,10 @@ into the ground.
 
 Velocities and accelerations come from the frames by second-order central differences
 of the root's position channels and of the joints' rotation matrices (not of their Euler
-angles, which swing by pi in an instant where they lock). Residuals are given in percent
+angles, which swing by pi in an instant where they lock). The net external force, in
+flight and on the ground, is the centre of mass's acceleration (its own second
+differences) times the mass, exact on a ballistic parabola at any frame rate
+(:func:`external_force`); the torque about the centre of mass is the inverse dynamics'. Residuals are given in percent
 of body weight ``M g`` for forces and of ``M g x 1 m`` for torques.
 
 An acceleration whose stencil spans a change of contact measures neither regime: the
@@ -318,6 +321,8 @@ def validity_metrics(
     about_com = result.root_torque - torch.linalg.cross(
         mom.com - k.origin[:, 0], result.root_force, dim=-1
     )
+    force = external_force(body, mom.com, motion.frame_time)
+    about_root = about_com + torch.linalg.cross(mom.com - k.origin[:, 0], force, dim=-1)
     down = torch.tensor(schedule.down)
     flight = ~down.any(-1)
     # The two frames at each end of the clip hold one-sided differences: left out.
@@ -338,14 +343,12 @@ def validity_metrics(
         dim=2,
     )
     stance = down.any(-1) & measured
-    split = split_ground_wrench(
-        result.root_force, result.root_torque, k.origin[:, 0], mom.com, centres, down, ground
-    )
+    split = split_ground_wrench(force, about_root, k.origin[:, 0], mom.com, centres, down, ground)
     normal = split.force[..., 1]
     active = down & stance[:, None]
     margin = _support_margin(split, centres, corners, down)
     return ValidityReport(
-        flight_force_pct=_max(result.root_force.norm(dim=-1)[in_flight]) / weight * 100,
+        flight_force_pct=_max(force.norm(dim=-1)[in_flight]) / weight * 100,
         flight_torque_pct=_max(about_com.norm(dim=-1)[in_flight]) / weight * 100,
         friction_ratio=_max(split.friction_ratio[active & (normal > 0)]),
         pulling_frames=int((active & (normal <= 0)).any(-1).sum()),
@@ -357,6 +360,24 @@ def validity_metrics(
         velocity_jump_mps=velocity_jump(mom.com, schedule, motion.frame_time),
         obstacle_penetration_mm=_obstacle_penetration(body, k, feet, obstacles) * 1000,
     )
+
+
+def external_force(body: Body, com: Tensor, frame_time: float) -> Tensor:
+    """The net external force ``(T, 3)`` (N) the frames' centre of mass ``com (T, 3)``
+    needs: ``M (a - g)``, with ``a`` its second central differences (as
+    :func:`frame_derivatives` takes them).
+
+    Why not the inverse dynamics' root force: that sums the segments' accelerations,
+    built from the rotation matrices' differences, whose truncation error grows with
+    the frame time squared and the limbs' speed (an exactly ballistic flight of a leap
+    read 7.1 % of body weight at 30 fps and 0.71 % at 120 fps; the paper's condition is
+    on the centre of mass's acceleration, and its second differences are exact on a
+    parabola at any frame rate). The torque about the centre of mass needs the
+    segments' rotations and stays the inverse dynamics'."""
+    _, _, acceleration = _with_derivatives(com.numpy(), frame_time)
+    gravity = torch.tensor(GRAVITY, dtype=torch.float64)
+    force: Tensor = body.total_mass * (acceleration - gravity)
+    return force
 
 
 def _obstacle_penetration(

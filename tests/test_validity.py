@@ -10,7 +10,7 @@ from scipy.spatial.transform import Rotation
 from solver import validity
 from solver.body import build_body
 from solver.database import MotionDatabase
-from solver.dynamics import GRAVITY
+from solver.dynamics import GRAVITY, center_of_mass
 from solver.rotation import matrix_to_euler
 from solver.sketch import sketch_clip
 from solver.validity import (
@@ -47,6 +47,39 @@ def test_a_rigid_body_in_free_fall_is_valid_in_flight(db: MotionDatabase) -> Non
     report = validity_metrics(motion, body, ContactSchedule(np.zeros((60, 2), dtype=bool)))
     assert report.flight_force_pct < 1e-6
     assert report.flight_torque_pct < 1e-6
+
+
+def test_a_ballistic_centre_of_mass_reads_no_flight_force_at_30_fps(db: MotionDatabase) -> None:
+    """Legs and arms swung at 1.5 Hz through 0.8 rad while the root moves so that the
+    centre of mass follows a parabola exactly, at 30 fps: the centre of mass's own
+    differences read no residual force, where the segments' accelerations from the
+    rotation matrices' differences (the inverse dynamics' root force) read several
+    percent of body weight."""
+    motion, _ = frozen_pose_motion(db, "13_11", 31, lambda t: 0.0 * t)
+    skeleton = motion.skeleton
+    dt = 1.0 / 30.0
+    t = np.arange(motion.num_frames) * dt
+    channels = motion.channels.copy()
+    swing = 0.8 * np.sin(2 * np.pi * 1.5 * t)
+    for name, sign in (("lThigh", 1), ("rThigh", -1), ("lShldr", -1), ("rShldr", 1)):
+        index = list(skeleton.rotation_channel_indices(skeleton.index(name)))
+        order = skeleton.rotation_order(skeleton.index(name))
+        R = Rotation.from_rotvec(np.outer(sign * swing, [1.0, 0.0, 0.0])).as_matrix()
+        base = Rotation.from_euler(order, channels[0, index]).as_matrix()
+        channels[:, index] = matrix_to_euler(torch.tensor(base @ R), order).numpy()
+    body = build_body(skeleton, "cgspeed-daz")
+    axes = skeleton.position_channel_indices(0)
+    position = [axes["X"], axes["Y"], axes["Z"]]
+    channels[:, position] = 0.0
+    offset = center_of_mass(body, torch.tensor(channels)).numpy()
+    g = -GRAVITY[1]
+    parabola = np.stack([0.5 + 1.2 * t, 1.0 + 2.5 * t - 0.5 * g * t * t, 3.0 * t], 1)
+    channels[:, position] = parabola - offset
+    flight = motion.replace(channels=channels, frame_time=dt)
+    schedule = ContactSchedule(np.zeros((flight.num_frames, 2), dtype=bool))
+    assert validity_metrics(flight, body, schedule).flight_force_pct < 1e-6
+    root_force = validity.frame_inverse_dynamics(body, flight).root_force[2:-2]
+    assert float(root_force.norm(dim=-1).max()) / (body.total_mass * g) > 0.01
 
 
 def test_a_pose_hovering_in_the_air_is_not(db: MotionDatabase) -> None:
