@@ -2,12 +2,14 @@
 Lagrangian left.
 
 Run as ``python -m bench.sqp STAGE1.pt [END.pt] [--stage 1|2] [--iterations N]
-[--hessian exact|bfgs] [SPEC]`` (files from ``make bench-stage2``'s ``--stage1`` and
+[--hessian exact|bfgs] [--flat] [SPEC]`` (``--flat``: without the steps carried along the
+face by the true Hessian; files from ``make bench-stage2``'s ``--stage1`` and
 ``--save``; without END, stage 2 starts at stage 1's end and stage 1 at stage 1's end
 too). Runs :func:`solver.synthesis.finish_stage` (Sl1QP, :mod:`solver.sqp`) with the
 saved multipliers and prints one line per iteration: objective (unscaled), largest
 violation, stationarity, step, trust radius, penalty, the Hessian's added ``sigma``,
-the programs the step solved, its decrease ratio, seconds. One torch thread.
+the programs the step solved, its decrease ratio (and ``curved`` where the step was
+carried along its face), seconds. One torch thread.
 """
 
 from __future__ import annotations
@@ -34,6 +36,9 @@ def main() -> None:
     parser.add_argument("--stage", type=int, choices=(1, 2), default=2)
     parser.add_argument("--iterations", type=int, default=60)
     parser.add_argument("--hessian", choices=("exact", "bfgs"), default="exact")
+    parser.add_argument(
+        "--flat", action="store_true", help="without the steps carried by the true Hessian"
+    )
     args = parser.parse_args()
     db = single_thread_database()
     spec = JobSpec.model_validate_json(args.spec.read_text(encoding="utf-8"))
@@ -53,7 +58,7 @@ def main() -> None:
             f"{it.iteration:3d} objective {it.objective / f_scale:10.4f} violation "
             f"{it.max_violation:9.3g} stationarity {it.stationarity:9.3g} step {it.step:8.3g} "
             f"radius {it.radius:8.3g} penalty {it.penalty:8.3g} sigma {it.sigma:8.3g} "
-            f"programs {it.programs:2d} ratio {it.ratio:6.3f} "
+            f"programs {it.programs:2d} ratio {it.ratio:6.3f}{' curved' if it.curved else ''} "
             f"{time.perf_counter() - started:6.0f} s",
             flush=True,
         )
@@ -69,6 +74,7 @@ def main() -> None:
             tolerance_stationarity=spec.solver.optimality_tolerance,
             tolerance_feasibility=spec.solver.feasibility_tolerance,
             max_iterations=args.iterations,
+            curved_steps=not args.flat,
         ),
         report,
     )

@@ -27,8 +27,8 @@ from schemas.spec import JobSpec
 from solver.optimizer import MinimizeResult, OptimizerOptions, WarmStart
 from solver.problem import Problem, build_problem, stack_problems
 from solver.sqp import SQPOptions
+from solver.stage import StageEvaluator
 from solver.synthesis import (
-    StageEvaluator,
     finish_job,
     solve_stage,
     stage_options,

@@ -47,6 +47,7 @@ from typing import Literal
 import numpy as np
 import piqp
 import torch
+from scipy.optimize import brentq
 from torch import Tensor
 
 from solver.optimizer import Status
@@ -93,6 +94,8 @@ LagrangianHessian = Callable[[np.ndarray, np.ndarray, np.ndarray], np.ndarray]
 EIGENVALUE_FLOOR = 1e-8
 # A linearized row within this of zero at a step is active there.
 ACTIVE_TOLERANCE = 1e-7
+# A linearized row below -INACTIVE_SLACK at a step is inactive there, multiplier zero.
+INACTIVE_SLACK = 1e-6
 
 
 @dataclass(frozen=True)
@@ -100,8 +103,9 @@ class SQPOptions:
     """Convergence as :class:`solver.optimizer.OptimizerOptions`: largest violation,
     projected gradient of the Lagrangian ``|P(x - grad L) - x|_inf`` and complementarity
     ``|min(-c_I, mu)|_inf`` within the tolerances. ``max_iterations`` counts
-    linearizations; ``time_limit`` wall-clock seconds; ``should_stop`` is asked before
-    each linearization (True ends ``cancelled``)."""
+    linearizations; ``time_limit`` wall-clock seconds; ``curved_steps`` carries each
+    program's step along its face by the exact Hessian (:func:`_curved_step`);
+    ``should_stop`` is asked before each linearization (True ends ``cancelled``)."""
 
     tolerance_stationarity: float = 1e-8
     tolerance_feasibility: float = 1e-8
@@ -111,6 +115,7 @@ class SQPOptions:
     initial_penalty: float = 100.0
     max_penalty: float = 1e10
     time_limit: float | None = None
+    curved_steps: bool = True
     should_stop: Callable[[], bool] | None = field(default=None, compare=False)
 
     def __post_init__(self) -> None:
@@ -138,7 +143,8 @@ class SQPIterate:
     (:func:`convexified`: 0 where it flipped eigenvalues instead, or without an exact
     Hessian), how many programs the step solved for penalties and regions (1: the first
     was accepted) and its ratio of the merit function's actual decrease to the model's
-    (nan where the model saw nothing to gain)."""
+    (nan where the model saw nothing to gain), and whether the step was carried along
+    its face by the true Hessian (:func:`_curved_step`)."""
 
     iteration: int
     objective: float
@@ -150,6 +156,7 @@ class SQPIterate:
     sigma: float = 0.0
     programs: int = 1
     ratio: float = math.nan
+    curved: bool = False
 
 
 @dataclass(frozen=True)
@@ -282,7 +289,8 @@ class _Model:
     """The quadratic model at the current point ``x (n,)``: its linearization, ``B (n,
     n)`` and the bounds ``(n,)``; where ``B = H + sigma A^T A`` (:func:`convexified`),
     ``sigma`` and which rows make ``A``: every equality, the inequalities ``held
-    (m_I,)`` and the unknowns ``on_bound (n,)``."""
+    (m_I,)`` and the unknowns ``on_bound (n,)``; ``hessian (n, n)`` the Lagrangian's
+    Hessian itself where the model was made from it (for :func:`_curved_step`)."""
 
     lin: Linearization
     B: np.ndarray
@@ -292,6 +300,7 @@ class _Model:
     sigma: float = 0.0
     held: np.ndarray | None = None
     on_bound: np.ndarray | None = None
+    hessian: np.ndarray | None = None
 
     def hessian_times(self, d: np.ndarray) -> np.ndarray:
         """``H d``: ``B d`` without ``sigma A^T A d``."""
@@ -322,12 +331,11 @@ class _Model:
 def _solve_program(model: _Model, radius: float, nu: float) -> _Step:
     """The elastic program's step within the bounds and the trust region (only the
     inequality rows that can reach zero within it enter: ``c + |J|_1 radius >= 0``)."""
-    lin, B, x, lower, upper = model.lin, model.B, model.x, model.lower, model.upper
+    lin, B, x = model.lin, model.B, model.x
     n = x.shape[0]
     reach = np.abs(lin.j_ineq).sum(1) * radius
     rows = np.nonzero(lin.c_ineq + reach >= 0)[0]
-    step_lo = np.minimum(np.maximum(lower - x, -radius), 0.0)
-    step_hi = np.maximum(np.minimum(upper - x, radius), 0.0)
+    step_lo, step_hi = _step_bounds(model, radius)
     program = _program(lin, B, rows, step_lo, step_hi, nu)
     v, y = _solved(program)
     violated, met = program.violated, program.met
@@ -337,15 +345,175 @@ def _solve_program(model: _Model, radius: float, nu: float) -> _Step:
     mu = np.zeros_like(lin.c_ineq)
     mu[violated] = y[2 * m_e : 2 * m_e + m_v]
     mu[met] = y[2 * m_e + m_v : 2 * m_e + m_v + met.shape[0]]
-    lam, mu = model.multipliers(lam, mu, d)
     linear_eq = lin.c_eq + lin.j_eq @ d
     linear_in = lin.c_ineq[rows] + lin.j_ineq[rows] @ d
+    # The interior point leaves multipliers of about its tolerance over the slack on
+    # rows the step clearly leaves inactive (5e-8 at a slack of 1e-2 on a test problem,
+    # above the complementarity tolerance, so the solve never ended); an exact
+    # program's are zero there.
+    mu[rows[linear_in < -INACTIVE_SLACK]] = 0.0
+    lam, mu = model.multipliers(lam, mu, d)
     infeasibility = l1_infeasibility(linear_eq, linear_in)
     at_step = float(lin.grad @ d + 0.5 * d @ B @ d) + nu * infeasibility
     predicted = nu * l1_infeasibility(lin.c_eq, lin.c_ineq) - at_step
     free = _off_step_bounds(d, step_lo, step_hi)
     largest = _largest_least_squares_multiplier(model, d, rows, linear_eq, linear_in, free, nu)
     return _Step(d, lam, mu, predicted, largest, infeasibility)
+
+
+def _step_bounds(model: _Model, radius: float) -> tuple[np.ndarray, np.ndarray]:
+    """The step's lower and upper bounds ``(n,)``: the unknowns' and the trust region's."""
+    step_lo = np.minimum(np.maximum(model.lower - model.x, -radius), 0.0)
+    step_hi = np.maximum(np.minimum(model.upper - model.x, radius), 0.0)
+    return step_lo, step_hi
+
+
+def _curved_step(model: _Model, step: _Step, radius: float, nu: float) -> _Step | None:
+    """The program's step ``step.d`` carried on along the face it ends on, by the
+    Lagrangian's own Hessian: the second phase of an SLQP method (R. H. Byrd, N. I. M.
+    Gould, J. Nocedal and R. A. Waltz, "An algorithm for nonlinear optimization using
+    linear programming and equality constrained subproblems", Math. Programming 100,
+    2004). None without the Hessian, without a face to move along, or where the
+    model does not fall along it.
+
+    The face: every equality and every inequality row active or violated in the
+    linearization at ``d`` keep their linearized values (so the l1 infeasibility stays
+    that of ``d``), and the unknowns ``d`` takes to their bounds stay there. On it the
+    quadratic ``g^T p + p^T H p / 2`` is minimized over the face's null space ``Z``
+    within a ball (exactly, by :func:`trust_region_subproblem`) as wide as ``d``'s own
+    part along the face, or the region's radius where that is more; then the step goes
+    from ``d`` toward that minimizer as far as the bounds and the rows off the face
+    allow. The trust region's box is the program's alone, as an SLQP method's
+    equality-constrained step has its own region (its ratio decides).
+
+    Why: where ``H`` is indefinite on the active rows' tangent space no ``sigma`` makes
+    the program convex, :func:`convexified` flips the negative eigenvalues, and the
+    program's step follows ``|H|``: on the synthesis' stage 2 of the 2 s jump the
+    steps then sat at a radius of 0.05 with ratios of 0.3-0.6, the objective falling
+    by about 1 an iteration. Where the program's model is ``H`` on the face (``sigma
+    > 0``), ``d`` already minimizes it there and the carried step is ``d`` itself."""
+    H = model.hessian
+    if H is None:
+        return None
+    lin, d = model.lin, step.d
+    room_lo, room_hi = model.lower - model.x, model.upper - model.x
+    slack = 1e-9 * np.maximum(1.0, np.abs(d))
+    free = (d > room_lo + slack) & (d < room_hi - slack)
+    if not free.any():
+        return None
+    linear_in = lin.c_ineq + lin.j_ineq @ d
+    on_face = linear_in >= -ACTIVE_TOLERANCE
+    face = np.vstack([lin.j_eq, lin.j_ineq[on_face]])[:, free]
+    Z = _null_space(face, int(free.sum()))
+    if Z.shape[1] == 0:
+        return None
+    along = Z.T @ d[free]
+    base = d.copy()
+    base[free] = d[free] - Z @ along
+    H_free = H[np.ix_(free, free)]
+    gradient = (lin.grad + H @ base)[free]
+    width = max(float(np.linalg.norm(along)), radius)
+    u = trust_region_subproblem(Z.T @ gradient, Z.T @ H_free @ Z, width)
+    direction = np.zeros_like(d)
+    direction[free] = Z @ (u - along)
+    alpha = _longest_fraction(
+        direction, d, room_lo, room_hi, lin.j_ineq[~on_face], linear_in[~on_face]
+    )
+    if alpha <= 0:
+        return None
+    carried = d + alpha * direction
+    model_at = float(lin.grad @ carried + 0.5 * carried @ H @ carried)
+    if model_at >= float(lin.grad @ d + 0.5 * d @ H @ d):
+        return None
+    predicted = nu * l1_infeasibility(lin.c_eq, lin.c_ineq) - model_at - nu * step.infeasibility
+    if not predicted > 0:
+        return None
+    # The program's multipliers belong to d: those of the face at the carried step
+    # are the least-squares ones (the next model's Hessian and the stationarity
+    # measure take them; with the program's, HS 76 stopped short of converging at its
+    # optimum, stationarity 8e-2).
+    y = np.linalg.lstsq(face.T, -(lin.grad + H @ carried)[free], rcond=1e-10)[0]
+    m_e = lin.c_eq.shape[0]
+    mu = np.zeros_like(lin.c_ineq)
+    mu[on_face] = np.maximum(y[m_e:], 0.0)
+    return replace(step, d=carried, lam=y[:m_e], mu=mu, predicted=predicted)
+
+
+def _null_space(rows: np.ndarray, n: int) -> np.ndarray:
+    """An orthonormal basis ``(n, n - rank)`` of the null space of ``rows (k, n)``;
+    singular values below 1e-10 of the largest count as zero (dependent active rows
+    are common at a landing)."""
+    if rows.shape[0] == 0:
+        return np.eye(n)
+    _, singular, vt = np.linalg.svd(rows, full_matrices=True)
+    rank = int((singular > 1e-10 * singular.max(initial=0.0)).sum()) if singular.size else 0
+    basis: np.ndarray = vt[rank:].T
+    return basis
+
+
+def _longest_fraction(
+    direction: np.ndarray,
+    d: np.ndarray,
+    lo: np.ndarray,
+    hi: np.ndarray,
+    j_off: np.ndarray,
+    linear_off: np.ndarray,
+) -> float:
+    """The largest ``alpha`` in [0, 1] that keeps ``d + alpha direction`` (``(n,)``)
+    within ``lo``, ``hi`` (``(n,)``) and the rows off the face (``j_off (k, n)``, their
+    linearized values ``linear_off (k,)`` at ``d``, all negative) at or below zero."""
+    alpha = 1.0
+    with np.errstate(divide="ignore", invalid="ignore"):
+        up, down = direction > 0, direction < 0
+        if up.any():
+            alpha = min(alpha, float(((hi - d)[up] / direction[up]).min()))
+        if down.any():
+            alpha = min(alpha, float(((lo - d)[down] / direction[down]).min()))
+        rates = j_off @ direction
+        rising = rates > 0
+        if rising.any():
+            alpha = min(alpha, float((-linear_off[rising] / rates[rising]).min()))
+    return max(alpha, 0.0)
+
+
+def trust_region_subproblem(g: np.ndarray, M: np.ndarray, radius: float) -> np.ndarray:
+    """The global minimizer ``u (k,)`` of ``g^T u + u^T M u / 2`` over ``|u|_2 <=
+    radius`` for a symmetric ``M (k, k)`` of any inertia (J. J. More and D. C.
+    Sorensen, "Computing a trust region step", SIAM J. Sci. Stat. Comput. 4, 1983),
+    by ``M``'s eigendecomposition: ``u = -(M + lam I)^-1 g`` for the least ``lam >=
+    max(0, -lambda_min)`` that puts it inside, and in the hard case (``g`` without
+    a component along the lowest eigenvectors) that step plus the lowest eigenvector
+    to the boundary."""
+    w, V = np.linalg.eigh(0.5 * (M + M.T))
+    a = V.T @ g
+    scale = max(float(np.abs(w).max(initial=0.0)), 1e-300)
+    if w[0] > 1e-12 * scale:
+        newton = -a / w
+        if float(np.linalg.norm(newton)) <= radius:
+            result: np.ndarray = V @ newton
+            return result
+
+    def excess(lam: float) -> float:
+        return float(np.linalg.norm(a / (w + lam))) - radius
+
+    low = max(0.0, -float(w[0]))
+    start = low + 1e-14 * max(scale, 1.0)
+    if excess(start) > 0:
+        high = float(np.linalg.norm(a)) / radius + low + 1.0
+        lam = brentq(excess, start, high, xtol=1e-14, rtol=1e-12)
+        boundary: np.ndarray = V @ (-a / (w + lam))
+        # Near a pole the root's rounding leaves |u| a few 1e-10 off the radius.
+        boundary *= radius / max(float(np.linalg.norm(boundary)), 1e-300)
+        return boundary
+    # Inside the ball at the least admissible shift: the components along the lowest
+    # eigenvectors are (nearly) absent from g, and where lambda_min < 0 the step goes
+    # along the lowest one to the boundary (the hard case).
+    lowest = w <= w[0] + 1e-12 * scale
+    inside = np.where(lowest, 0.0, -a / np.where(lowest, 1.0, w + low))
+    if low > 0:
+        inside[0] = math.sqrt(max(radius**2 - float(inside @ inside), 0.0))
+    result_inside: np.ndarray = V @ inside
+    return result_inside
 
 
 def _off_step_bounds(d: np.ndarray, step_lo: np.ndarray, step_hi: np.ndarray) -> np.ndarray:
@@ -560,10 +728,9 @@ def sl1qp(
         if lagrangian_hessian is not None and pending is not None:
             held = _held_rows(lin, pending[1], options.tolerance_feasibility)
             bounded = _on_bound(x, lower, upper)
-            B, sigma = convexified(
-                lagrangian_hessian(x, *pending), _stiffened_rows(lin, held, bounded)
-            )
-            model = _Model(lin, B, x, lower, upper, sigma, held, bounded)
+            H = lagrangian_hessian(x, *pending)
+            B, sigma = convexified(H, _stiffened_rows(lin, held, bounded))
+            model = _Model(lin, B, x, lower, upper, sigma, held, bounded, 0.5 * (H + H.T))
         else:
             model = _Model(lin, B, x, lower, upper)
         outcome = _trust_region_step(model, values, radius, nu, options)
@@ -575,7 +742,7 @@ def sl1qp(
                 else Status.MAX_ITERATIONS
             )
             break
-        step, radius, nu, infeasible, programs, ratio = outcome
+        step, radius, nu, infeasible, programs, ratio, curved = outcome
         if infeasible:
             status = Status.INFEASIBLE
             break
@@ -607,6 +774,7 @@ def sl1qp(
                     model.sigma,
                     programs,
                     ratio,
+                    curved,
                 )
             )
     return SQPResult(
@@ -677,10 +845,11 @@ def _penalty_too_small(
 
 def _trust_region_step(
     model: _Model, values: Values, radius: float, nu: float, options: SQPOptions
-) -> tuple[_Step, float, float, bool, int, float] | None:
+) -> tuple[_Step, float, float, bool, int, float, bool] | None:
     """An accepted step with the next radius and penalty, whether the point is locally
-    infeasible, how many programs it took and its decrease ratio; None when the region
-    shrank to nothing or no step lowers the merit function."""
+    infeasible, how many programs it took, its decrease ratio and whether it is a
+    curved step; None when the region shrank to nothing or no step lowers the merit
+    function."""
     lin, x = model.lin, model.x
     programs = 0
     while radius > 1e-12 * max(1.0, float(np.abs(x).max(initial=0.0))):
@@ -688,7 +857,7 @@ def _trust_region_step(
         programs += 1
         grow, infeasible = _penalty_too_small(model, radius, nu, step, options)
         if infeasible:
-            return step, radius, nu, True, programs, math.nan
+            return step, radius, nu, True, programs, math.nan, False
         if grow and nu < options.max_penalty:
             nu = min(max(2.0 * step.largest, 2.0 * nu), options.max_penalty)
             continue
@@ -699,8 +868,16 @@ def _trust_region_step(
             # raise the merit function beyond rounding (a program solved inexactly, at
             # a penalty of 1e10, once took HS 13 from f = 1 + 3e-7 to 1.96).
             if _merit(values, x + step.d, nu)[0] <= phi + 1e-12 * max(1.0, abs(phi)):
-                return step, radius, nu, False, programs, math.nan
+                return step, radius, nu, False, programs, math.nan, False
             return None
+        curved = _curved_step(model, step, radius, nu) if options.curved_steps else None
+        if curved is not None:
+            curved_ratio = _ratio(values, x, curved.d, curved.predicted, phi, nu)[0]
+            if curved_ratio >= ACCEPT:
+                curved_length = float(np.abs(curved.d).max(initial=0.0))
+                if curved_ratio > GROW and curved_length >= 0.9 * radius:
+                    radius = min(2.0 * radius, options.max_radius)
+                return curved, radius, nu, False, programs, curved_ratio, True
         ratio, c_eq_d, c_in_d = _ratio(values, x, step.d, step.predicted, phi, nu)
         if ratio < ACCEPT and np.isfinite(c_eq_d).all() and np.isfinite(c_in_d).all():
             # Two second-order corrections, each judged against the first program's
@@ -720,7 +897,7 @@ def _trust_region_step(
         if ratio >= ACCEPT:
             if ratio > GROW and length >= 0.9 * radius:
                 radius = min(2.0 * radius, options.max_radius)
-            return step, radius, nu, False, programs, ratio
+            return step, radius, nu, False, programs, ratio, False
         radius = 0.25 * length
     return None
 

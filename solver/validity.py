@@ -15,8 +15,9 @@ of the root's position channels and of the joints' rotation matrices (not of the
 angles, which swing by pi in an instant where they lock). The net external force, in
 flight and on the ground, is the centre of mass's acceleration (its own second
 differences) times the mass, exact on a ballistic parabola at any frame rate
-(:func:`external_force`); the torque about the centre of mass is the inverse dynamics'. Residuals are given in percent
-of body weight ``M g`` for forces and of ``M g x 1 m`` for torques.
+(:func:`external_force`); the torque about the centre of mass is the inverse
+dynamics'. Residuals are given in percent of body weight ``M g`` for forces and of
+``M g x 1 m`` for torques.
 
 An acceleration whose stencil spans a change of contact measures neither regime: the
 ground force may fall to nothing at a lift-off, so the acceleration is discontinuous

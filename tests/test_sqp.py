@@ -6,6 +6,7 @@ from __future__ import annotations
 
 import math
 from collections.abc import Callable
+from dataclasses import replace
 
 import numpy as np
 import pytest
@@ -20,6 +21,7 @@ from solver.sqp import (
     damped_bfgs,
     linearization_of,
     sl1qp,
+    trust_region_subproblem,
 )
 from tests.hock_schittkowski import PROBLEMS, HSProblem
 from tests.test_optimizer import reference_solutions_of
@@ -213,6 +215,101 @@ def test_the_callback_counts_the_programs_a_rejected_step_took() -> None:
     assert seen[0].ratio == pytest.approx(
         (81 / 4 - (3 - 27 / 16) ** 4 / 4) / (27 * 27 / 16 - (27 / 16) ** 2 / 2)
     )
+
+
+def _double_wells(x: Tensor) -> Tensor:
+    """``sum(x^4 / 4 - x^2) + 0.3 sum(x_i x_i+1)`` of ``x (B, 8)``: concave near 0."""
+    return (x**4 / 4 - x**2).sum(1) + 0.3 * (x[:, 1:] * x[:, :-1]).sum(1)
+
+
+DOUBLE_WELLS = HSProblem(
+    name="double wells",
+    fun=_double_wells,
+    eq=lambda x: (x.sum(1) - 1.0)[:, None],
+    ineq=lambda x: torch.stack([x[:, 0] - 1.5, -x[:, 1] - 1.5], 1),
+    x0=(0.0,) * 8,
+    lower=(-math.inf,) * 8,
+    upper=(math.inf,) * 8,
+    x_star=(),
+    f_star=math.nan,
+)
+
+
+def _solve_double_wells(seed: int, **options: object) -> SQPResult:
+    problem = replace(
+        DOUBLE_WELLS, x0=tuple(np.random.default_rng(seed).normal(scale=0.01, size=8))
+    )
+    return solve(problem, exact=True, **options)
+
+
+def test_curved_steps_leave_an_indefinite_region_in_fewer_iterations() -> None:
+    """From ten starts near a saddle of eight coupled double wells under one equality
+    (the Hessian indefinite on the constraint's tangent space until the end), the steps
+    carried along the face by the true Hessian reach a KKT point in fewer iterations
+    than the convexified program's steps alone (measured: 11-14 against 15-34)."""
+    curved = [_solve_double_wells(seed, tolerance_stationarity=1e-6) for seed in range(10)]
+    flat = [
+        _solve_double_wells(seed, tolerance_stationarity=1e-6, curved_steps=False)
+        for seed in range(10)
+    ]
+    assert all(r.status is Status.CONVERGED for r in curved + flat)
+    for result in curved:
+        linearize, _ = linearization_of(DOUBLE_WELLS.fun, DOUBLE_WELLS.eq, DOUBLE_WELLS.ineq)
+        assert result.stationarity <= 1e-6
+        lin = linearize(result.x)
+        gradient = lin.grad + lin.j_eq.T @ result.multipliers_eq
+        gradient += lin.j_ineq.T @ result.multipliers_ineq
+        assert np.abs(gradient).max() <= 1e-6
+    mean = np.mean([r.iterations for r in curved])
+    assert mean <= 0.75 * np.mean([r.iterations for r in flat])
+
+
+def test_a_multiplier_left_on_an_inactive_row_does_not_keep_the_solve_going() -> None:
+    """The interior point left 5e-8 on a row 1e-2 inside, above the complementarity
+    tolerance of 1e-8: the solve ran to its iteration limit at a KKT point."""
+    result = _solve_double_wells(0, max_iterations=60)
+    assert result.status is Status.CONVERGED
+    assert result.complementarity <= 1e-8
+
+
+@pytest.mark.parametrize("seed", range(6))
+@pytest.mark.parametrize("radius", [0.1, 1.0, 10.0])
+def test_the_trust_region_step_meets_more_and_sorensens_conditions(
+    seed: int, radius: float
+) -> None:
+    """The global minimizer of an indefinite (or definite) quadratic in a ball, by the
+    conditions that characterize it: ``(M + lam I) u = -g``, ``M + lam I`` positive
+    semidefinite, ``lam >= 0`` and ``lam (radius - |u|) = 0``; and no sampled point of
+    the ball lies lower. Seeds 4 and 5 are the hard case (``g`` orthogonal to the
+    lowest eigenvector of an indefinite ``M``)."""
+    rng = np.random.default_rng(seed)
+    Q = np.linalg.qr(rng.normal(size=(6, 6)))[0]
+    w = rng.normal(size=6) * 3
+    if seed >= 4:
+        w[0] = -abs(w).max() - 1.0
+    M = (Q * w) @ Q.T
+    g = rng.normal(size=6)
+    if seed >= 4:
+        g -= (Q[:, np.argmin(w)] @ g) * Q[:, np.argmin(w)]
+    u = trust_region_subproblem(g, M, radius)
+    norm = float(np.linalg.norm(u))
+    assert norm <= radius * (1 + 1e-10)
+    inside = norm < radius * (1 - 1e-8)
+    lam = 0.0 if inside else -float(u @ (M @ u + g)) / norm**2
+    assert lam >= -1e-9
+    assert np.abs((M + lam * np.eye(6)) @ u + g).max() <= 1e-8 * (1 + abs(lam))
+    assert np.linalg.eigvalsh(M + lam * np.eye(6))[0] >= -1e-8 * (1 + abs(w).max())
+
+    def model(v: np.ndarray) -> np.ndarray:
+        return v @ g + 0.5 * np.einsum("...i,ij,...j->...", v, M, v)
+
+    samples = rng.normal(size=(20000, 6))
+    samples *= (
+        radius
+        * rng.uniform(size=(20000, 1)) ** (1 / 6)
+        / np.linalg.norm(samples, axis=1, keepdims=True)
+    )
+    assert model(samples).min() >= float(model(u)) - 1e-12 * (1 + radius**2)
 
 
 def test_damped_bfgs_stays_positive_definite() -> None:
