@@ -2,8 +2,9 @@
 Lagrangian left.
 
 Run as ``python -m bench.sqp STAGE1.pt [END.pt] [--stage 1|2] [--iterations N]
-[--hessian exact|bfgs] [--flat] [SPEC]`` (``--flat``: without the steps carried along the
-face by the true Hessian; files from ``make bench-stage2``'s ``--stage1`` and
+[--hessian exact|bfgs] [--flat] [--merit l1|augmented] [SPEC]`` (``--flat``: without
+the steps carried along the face by the true Hessian; ``--merit``: how steps are kept,
+``SQPOptions.merit``; files from ``make bench-stage2``'s ``--stage1`` and
 ``--save``; without END, stage 2 starts at stage 1's end and stage 1 at stage 1's end
 too). Runs :func:`solver.synthesis.finish_stage` (Sl1QP, :mod:`solver.sqp`) with the
 saved multipliers and prints one line per iteration: objective (unscaled), largest
@@ -38,6 +39,9 @@ def main() -> None:
     parser.add_argument("--hessian", choices=("exact", "bfgs"), default="exact")
     parser.add_argument(
         "--flat", action="store_true", help="without the steps carried by the true Hessian"
+    )
+    parser.add_argument(
+        "--merit", choices=("l1", "augmented"), default="l1", help="SQPOptions.merit"
     )
     args = parser.parse_args()
     db = single_thread_database()
@@ -75,6 +79,7 @@ def main() -> None:
             tolerance_feasibility=spec.solver.feasibility_tolerance,
             max_iterations=args.iterations,
             curved_steps=not args.flat,
+            merit=args.merit,
         ),
         report,
     )

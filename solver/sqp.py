@@ -104,7 +104,9 @@ class SQPOptions:
     projected gradient of the Lagrangian ``|P(x - grad L) - x|_inf`` and complementarity
     ``|min(-c_I, mu)|_inf`` within the tolerances. ``max_iterations`` counts
     linearizations; ``time_limit`` wall-clock seconds; ``curved_steps`` carries each
-    program's step along its face by the exact Hessian (:func:`_curved_step`);
+    program's step along its face by the exact Hessian (:func:`_curved_step`); ``merit``
+    "augmented" also keeps a step the augmented Lagrangian accepts
+    (:func:`_augmented_ratio`);
     ``should_stop`` is asked before each linearization (True ends ``cancelled``)."""
 
     tolerance_stationarity: float = 1e-8
@@ -116,6 +118,7 @@ class SQPOptions:
     max_penalty: float = 1e10
     time_limit: float | None = None
     curved_steps: bool = True
+    merit: Literal["l1", "augmented"] = "l1"
     should_stop: Callable[[], bool] | None = field(default=None, compare=False)
 
     def __post_init__(self) -> None:
@@ -131,6 +134,8 @@ class SQPOptions:
                 raise ValueError(f"options.{name} must be > 0, got {getattr(self, name)}")
         if self.max_iterations < 1:
             raise ValueError(f"options.max_iterations must be >= 1, got {self.max_iterations}")
+        if self.merit not in ("l1", "augmented"):
+            raise ValueError(f"options.merit must be 'l1' or 'augmented', got {self.merit!r}")
         if self.time_limit is not None and not self.time_limit > 0:
             raise ValueError(f"options.time_limit must be > 0 or None, got {self.time_limit}")
 
@@ -432,7 +437,7 @@ def _curved_step(model: _Model, step: _Step, radius: float, nu: float) -> _Step 
     # are the least-squares ones (the next model's Hessian and the stationarity
     # measure take them; with the program's, HS 76 stopped short of converging at its
     # optimum, stationarity 8e-2).
-    y = np.linalg.lstsq(face.T, -(lin.grad + H @ carried)[free], rcond=1e-10)[0]
+    y = np.linalg.lstsq(face.T, -(lin.grad + H @ carried)[free], rcond=1e-6)[0]
     m_e = lin.c_eq.shape[0]
     mu = np.zeros_like(lin.c_ineq)
     mu[on_face] = np.maximum(y[m_e:], 0.0)
@@ -872,13 +877,15 @@ def _trust_region_step(
             return None
         curved = _curved_step(model, step, radius, nu) if options.curved_steps else None
         if curved is not None:
-            curved_ratio = _ratio(values, x, curved.d, curved.predicted, phi, nu)[0]
+            curved_ratio, _, _, trial = _ratio(values, x, curved.d, curved.predicted, phi, nu)
+            curved_ratio = _judged(model, curved, curved_ratio, trial, nu, options)
             if curved_ratio >= ACCEPT:
                 curved_length = float(np.abs(curved.d).max(initial=0.0))
                 if curved_ratio > GROW and curved_length >= 0.9 * radius:
                     radius = min(2.0 * radius, options.max_radius)
                 return curved, radius, nu, False, programs, curved_ratio, True
-        ratio, c_eq_d, c_in_d = _ratio(values, x, step.d, step.predicted, phi, nu)
+        ratio, c_eq_d, c_in_d, trial = _ratio(values, x, step.d, step.predicted, phi, nu)
+        ratio = _judged(model, step, ratio, trial, nu, options)
         if ratio < ACCEPT and np.isfinite(c_eq_d).all() and np.isfinite(c_in_d).all():
             # Two second-order corrections, each judged against the first program's
             # model (they only move the step onto the constraints' curvature): the
@@ -929,15 +936,21 @@ def _projected_step(
     return moved
 
 
+# The trial point's objective and constraints.
+Trial = tuple[float, np.ndarray, np.ndarray]
+
+
 def _ratio(
     values: Values, x: np.ndarray, d: np.ndarray, predicted: float, phi: float, nu: float
-) -> tuple[float, np.ndarray, np.ndarray]:
+) -> tuple[float, np.ndarray, np.ndarray, Trial]:
     """The merit function's actual decrease over the model's ``predicted`` (-inf where
-    the trial point is not finite), and the constraints there."""
-    trial, c_eq, c_ineq = _merit(values, x + d, nu)
-    if not math.isfinite(trial):
-        return -math.inf, c_eq, c_ineq
-    return (phi - trial) / predicted, c_eq, c_ineq
+    the trial point is not finite), the constraints there, and the trial's values."""
+    trial = values(x + d)
+    f, c_eq, c_ineq = trial
+    merit = f + nu * l1_infeasibility(c_eq, c_ineq)
+    if not math.isfinite(merit):
+        return -math.inf, c_eq, c_ineq, trial
+    return (phi - merit) / predicted, c_eq, c_ineq, trial
 
 
 def _merit(values: Values, point: np.ndarray, nu: float) -> tuple[float, np.ndarray, np.ndarray]:
@@ -945,6 +958,50 @@ def _merit(values: Values, point: np.ndarray, nu: float) -> tuple[float, np.ndar
     there."""
     f, c_eq, c_ineq = values(point)
     return f + nu * l1_infeasibility(c_eq, c_ineq), c_eq, c_ineq
+
+
+def _augmented(
+    f: float, c_eq: np.ndarray, c_ineq: np.ndarray, lam: np.ndarray, mu: np.ndarray, rho: float
+) -> float:
+    """The augmented Lagrangian ``f + lam c_E + rho |c_E|^2 / 2 + sum psi(c_I, mu)``
+    (Rockafellar's form for the inequalities, Nocedal & Wright (17.65))."""
+    bent = c_ineq >= -mu / rho
+    psi = np.where(bent, mu * c_ineq + 0.5 * rho * c_ineq**2, -(mu**2) / (2 * rho))
+    return float(f + lam @ c_eq + 0.5 * rho * c_eq @ c_eq + psi.sum())
+
+
+def _augmented_ratio(model: _Model, step: _Step, trial: Trial, nu: float) -> float:
+    """The step's ratio of actual to predicted decrease of the augmented Lagrangian with
+    the step's multipliers and ``rho = nu``, the model's quadratic (the Lagrangian's
+    Hessian where the model has it) over the linearized constraints; -inf where the
+    model predicts no decrease or the trial is not finite.
+
+    Why: the l1 merit counts the constraints' curvature along a step in full; in the
+    augmented Lagrangian the multipliers' share of it cancels (the Maratos effect,
+    which a Lagrangian-based merit does not have). On the 2 s jump's stage 2 the
+    program's steps of 0.1-0.2 had l1 ratios of -0.43 and -6.95 and augmented ratios of
+    0.97-1.01 at rho of 10-1000."""
+    lin, d = model.lin, step.d
+    f, c_eq, c_ineq = trial
+    H = model.hessian if model.hessian is not None else model.B
+    at_x = _augmented(lin.fun, lin.c_eq, lin.c_ineq, step.lam, step.mu, nu)
+    at_trial = _augmented(f, c_eq, c_ineq, step.lam, step.mu, nu)
+    quadratic = lin.fun + float(lin.grad @ d + 0.5 * d @ H @ d)
+    linear_eq, linear_in = lin.c_eq + lin.j_eq @ d, lin.c_ineq + lin.j_ineq @ d
+    predicted = at_x - _augmented(quadratic, linear_eq, linear_in, step.lam, step.mu, nu)
+    if not (predicted > 0 and math.isfinite(at_trial)):
+        return -math.inf
+    return (at_x - at_trial) / predicted
+
+
+def _judged(
+    model: _Model, step: _Step, l1_ratio: float, trial: Trial, nu: float, options: SQPOptions
+) -> float:
+    """The ratio a step is kept by: the l1 merit's, or with ``options.merit``
+    "augmented" the augmented Lagrangian's where that is better."""
+    if options.merit != "augmented" or l1_ratio >= GROW:
+        return l1_ratio
+    return max(l1_ratio, _augmented_ratio(model, step, trial, nu))
 
 
 def linearization_of(

@@ -141,6 +141,17 @@ def test_second_order_correction_overcomes_the_maratos_effect() -> None:
     assert result.multipliers_eq[0] == pytest.approx(-1.5, abs=1e-7)
 
 
+@pytest.mark.parametrize("name", REGULAR)
+def test_the_augmented_merit_reaches_ipopts_optimum(name: str) -> None:
+    result = solve(PROBLEMS[name], True, max_iterations=200, merit="augmented")
+    assert result.status is Status.CONVERGED
+    reference = reference_solutions_of(name)["ipopt"]
+    assert abs(result.fun - reference) <= 1e-6 * max(1.0, abs(reference))
+    grad = lagrangian_gradient(PROBLEMS[name], result).numpy()
+    lower, upper = np.array(PROBLEMS[name].lower), np.array(PROBLEMS[name].upper)
+    assert np.abs(np.clip(result.x - grad, lower, upper) - result.x).max() <= 1e-7
+
+
 def test_an_infeasible_problem_ends_infeasible() -> None:
     """``x1^2 + x2^2 <= -1`` has no solution; the iterates reach the minimum of the
     infeasibility (the origin) and stop there."""
@@ -246,7 +257,7 @@ def test_curved_steps_leave_an_indefinite_region_in_fewer_iterations() -> None:
     """From ten starts near a saddle of eight coupled double wells under one equality
     (the Hessian indefinite on the constraint's tangent space until the end), the steps
     carried along the face by the true Hessian reach a KKT point in fewer iterations
-    than the convexified program's steps alone (measured: 11-14 against 15-34)."""
+    than the convexified program's steps alone (measured: 11-13 against 15-34)."""
     curved = [_solve_double_wells(seed, tolerance_stationarity=1e-6) for seed in range(10)]
     flat = [
         _solve_double_wells(seed, tolerance_stationarity=1e-6, curved_steps=False)
