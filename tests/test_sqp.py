@@ -344,6 +344,7 @@ def test_damped_bfgs_stays_positive_definite() -> None:
         ("initial_radius", 0.0),
         ("tolerance_stationarity", -1.0),
         ("time_limit", 0.0),
+        ("merit", "l2"),
     ],
 )
 def test_invalid_options(field: str, value: object) -> None:
