@@ -41,7 +41,7 @@ def main() -> None:
         "--flat", action="store_true", help="without the steps carried by the true Hessian"
     )
     parser.add_argument(
-        "--merit", choices=("l1", "augmented"), default="l1", help="SQPOptions.merit"
+        "--merit", choices=("l1", "augmented"), default=None, help="default: the spec's sqp_merit"
     )
     args = parser.parse_args()
     db = single_thread_database()
@@ -79,7 +79,7 @@ def main() -> None:
             tolerance_feasibility=spec.solver.feasibility_tolerance,
             max_iterations=args.iterations,
             curved_steps=not args.flat,
-            merit=args.merit,
+            merit=args.merit or spec.solver.sqp_merit,
         ),
         report,
     )

@@ -96,6 +96,7 @@ def finished(problem: Problem, result: MinimizeResult, options: OptimizerOptions
             tolerance_stationarity=solver.optimality_tolerance,
             tolerance_feasibility=solver.feasibility_tolerance,
             max_iterations=solver.sqp_iterations,
+            merit=solver.sqp_merit,
         ),
     )
     print(

@@ -287,6 +287,12 @@ class SolverOptions(_Model):
         "of its gradient, made positive definite, at every point, or only at the first "
         "and damped BFGS updates after it",
     )
+    sqp_merit: Literal["l1", "augmented"] = Field(
+        default="l1",
+        description="how the SQP finish keeps a step: by the l1 merit f + nu |c|_1, or "
+        "also where the augmented Lagrangian with the step's multipliers falls enough "
+        "(no Maratos effect)",
+    )
 
 
 class JobSpec(_Model):

@@ -528,6 +528,7 @@ def _job_options(problem: Problem, stops: _Stops, job: int) -> SQPOptions:
         max_iterations=solver.sqp_iterations,
         time_limit=max(stops.deadlines[job] - time.perf_counter(), 1e-3),
         should_stop=lambda: bool(stops()[job]),
+        merit=solver.sqp_merit,
     )
 
 

@@ -84,6 +84,7 @@ def errors_of(data: dict) -> list[dict]:
         ),
         ({"weights": {"torque": -1}}, ("weights", "torque"), "greater than or equal to 0"),
         ({"surprise": 1}, ("surprise",), "Extra inputs"),
+        ({"solver": {"sqp_merit": "l2"}}, ("solver", "sqp_merit"), "'l1' or 'augmented'"),
     ],
 )
 def test_invalid_specs_say_which_field_and_why(change: dict, where: tuple, says: str) -> None:
