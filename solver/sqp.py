@@ -393,10 +393,12 @@ def _curved_step(model: _Model, step: _Step, radius: float, nu: float) -> _Step 
 
     Why: where ``H`` is indefinite on the active rows' tangent space no ``sigma`` makes
     the program convex, :func:`convexified` flips the negative eigenvalues, and the
-    program's step follows ``|H|``: on the synthesis' stage 2 of the 2 s jump the
-    steps then sat at a radius of 0.05 with ratios of 0.3-0.6, the objective falling
-    by about 1 an iteration. Where the program's model is ``H`` on the face (``sigma
-    > 0``), ``d`` already minimizes it there and the carried step is ``d`` itself."""
+    program's step follows ``|H|``. Where the program's model is ``H`` on the face
+    (``sigma > 0``), ``d`` already minimizes it there and the carried step is ``d``
+    itself. Measured: eight coupled double wells from near a saddle converge in 11-13
+    iterations against 15-34, HS 71 in 8 against 14; on the 2 s jump's stage 2 the l1
+    merit never keeps it (the constraints' curvature along it), the augmented one does.
+    """
     H = model.hessian
     if H is None:
         return None
