@@ -288,10 +288,11 @@ class SolverOptions(_Model):
         "and damped BFGS updates after it",
     )
     sqp_merit: Literal["l1", "augmented"] = Field(
-        default="l1",
-        description="how the SQP finish keeps a step: by the l1 merit f + nu |c|_1, or "
-        "also where the augmented Lagrangian with the step's multipliers falls enough "
-        "(no Maratos effect)",
+        default="augmented",
+        description="how the SQP finish keeps a step: by the l1 merit f + nu |c|_1 "
+        "alone, or also where the augmented Lagrangian with the step's multipliers falls "
+        "enough (no Maratos effect; the 2 s jump's stage 2 finish converged with it and "
+        "stalled without)",
     )
 
 
