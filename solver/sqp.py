@@ -47,6 +47,7 @@ from typing import Literal
 import numpy as np
 import piqp
 import torch
+from scipy.linalg import null_space
 from scipy.optimize import brentq
 from torch import Tensor
 
@@ -404,8 +405,7 @@ def _curved_step(model: _Model, step: _Step, radius: float, nu: float) -> _Step 
         return None
     lin, d = model.lin, step.d
     room_lo, room_hi = model.lower - model.x, model.upper - model.x
-    slack = 1e-9 * np.maximum(1.0, np.abs(d))
-    free = (d > room_lo + slack) & (d < room_hi - slack)
+    free = _off_step_bounds(d, room_lo, room_hi)
     if not free.any():
         return None
     linear_in = lin.c_ineq + lin.j_ineq @ d
@@ -452,9 +452,7 @@ def _null_space(rows: np.ndarray, n: int) -> np.ndarray:
     are common at a landing)."""
     if rows.shape[0] == 0:
         return np.eye(n)
-    _, singular, vt = np.linalg.svd(rows, full_matrices=True)
-    rank = int((singular > 1e-10 * singular.max(initial=0.0)).sum()) if singular.size else 0
-    basis: np.ndarray = vt[rank:].T
+    basis: np.ndarray = null_space(rows, rcond=1e-10)
     return basis
 
 
