@@ -435,41 +435,15 @@ def _curved_step(model: _Model, step: _Step, radius: float, nu: float) -> _Step 
     predicted = nu * l1_infeasibility(lin.c_eq, lin.c_ineq) - model_at - nu * step.infeasibility
     if not predicted > 0:
         return None
-    lam, mu = _carried_multipliers(lin, H, carried, free, on_face, step)
-    return replace(step, d=carried, lam=lam, mu=mu, predicted=predicted)
-
-
-def _carried_multipliers(
-    lin: Linearization,
-    H: np.ndarray,
-    carried: np.ndarray,
-    free: np.ndarray,
-    on_face: np.ndarray,
-    step: _Step,
-) -> tuple[np.ndarray, np.ndarray]:
-    """The multipliers that leave the model's Lagrangian gradient ``g + H s + J^T y``
-    smallest over the ``free (n,)`` unknowns at the carried step ``s (n,)``: the
-    program's (those of ``d``), or the face's least-squares ones with the inequalities'
-    held at zero or above.
-
-    Why both: with the program's alone HS 76 stopped short of converging at its optimum
-    (stationarity 8e-2, the carried step far from ``d``); with the least-squares ones
-    alone the 2 s jump's finish sat at stationarity 1.97 for six iterations at its
-    optimum (dependent rows cut at 1e-6, negative ones clipped), until a program step
-    measured 4e-8."""
-    face = np.vstack([lin.j_eq, lin.j_ineq[on_face]])
-    gradient = lin.grad + H @ carried
-    y = np.linalg.lstsq(face[:, free].T, -gradient[free], rcond=1e-6)[0]
+    # The program's multipliers belong to d: those of the face at the carried step
+    # are the least-squares ones (the next model's Hessian and the stationarity
+    # measure take them; with the program's, HS 76 stopped short of converging at its
+    # optimum, stationarity 8e-2).
+    y = np.linalg.lstsq(face.T, -(lin.grad + H @ carried)[free], rcond=1e-6)[0]
     m_e = lin.c_eq.shape[0]
     mu = np.zeros_like(lin.c_ineq)
     mu[on_face] = np.maximum(y[m_e:], 0.0)
-    candidates = [(step.lam, step.mu), (y[:m_e], mu)]
-
-    def residual(pair: tuple[np.ndarray, np.ndarray]) -> float:
-        r = gradient + lin.j_eq.T @ pair[0] + lin.j_ineq.T @ pair[1]
-        return float(np.abs(r[free]).max(initial=0.0))
-
-    return min(candidates, key=residual)
+    return replace(step, d=carried, lam=y[:m_e], mu=mu, predicted=predicted)
 
 
 def _null_space(rows: np.ndarray, n: int) -> np.ndarray:
