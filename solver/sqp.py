@@ -337,11 +337,12 @@ class _Model:
 def _solve_program(model: _Model, radius: float, nu: float) -> _Step:
     """The elastic program's step within the bounds and the trust region (only the
     inequality rows that can reach zero within it enter: ``c + |J|_1 radius >= 0``)."""
-    lin, B, x = model.lin, model.B, model.x
+    lin, B, x, lower, upper = model.lin, model.B, model.x, model.lower, model.upper
     n = x.shape[0]
     reach = np.abs(lin.j_ineq).sum(1) * radius
     rows = np.nonzero(lin.c_ineq + reach >= 0)[0]
-    step_lo, step_hi = _step_bounds(model, radius)
+    step_lo = np.minimum(np.maximum(lower - x, -radius), 0.0)
+    step_hi = np.maximum(np.minimum(upper - x, radius), 0.0)
     program = _program(lin, B, rows, step_lo, step_hi, nu)
     v, y = _solved(program)
     violated, met = program.violated, program.met
@@ -365,13 +366,6 @@ def _solve_program(model: _Model, radius: float, nu: float) -> _Step:
     free = _off_step_bounds(d, step_lo, step_hi)
     largest = _largest_least_squares_multiplier(model, d, rows, linear_eq, linear_in, free, nu)
     return _Step(d, lam, mu, predicted, largest, infeasibility)
-
-
-def _step_bounds(model: _Model, radius: float) -> tuple[np.ndarray, np.ndarray]:
-    """The step's lower and upper bounds ``(n,)``: the unknowns' and the trust region's."""
-    step_lo = np.minimum(np.maximum(model.lower - model.x, -radius), 0.0)
-    step_hi = np.maximum(np.minimum(model.upper - model.x, radius), 0.0)
-    return step_lo, step_hi
 
 
 def _curved_step(model: _Model, step: _Step, radius: float, nu: float) -> _Step | None:
@@ -872,7 +866,7 @@ def _trust_region_step(
             # The model sees nothing left to gain: keep the step only if it does not
             # raise the merit function beyond rounding (a program solved inexactly, at
             # a penalty of 1e10, once took HS 13 from f = 1 + 3e-7 to 1.96).
-            if _merit(values, x + step.d, nu)[0] <= phi + 1e-12 * max(1.0, abs(phi)):
+            if _merit(values(x + step.d), nu) <= phi + 1e-12 * max(1.0, abs(phi)):
                 return step, radius, nu, False, programs, math.nan, False
             return None
         curved = _curved_step(model, step, radius, nu) if options.curved_steps else None
@@ -880,9 +874,7 @@ def _trust_region_step(
             curved_ratio, _, _, trial = _ratio(values, x, curved.d, curved.predicted, phi, nu)
             curved_ratio = _judged(model, curved, curved_ratio, trial, nu, options)
             if curved_ratio >= ACCEPT:
-                curved_length = float(np.abs(curved.d).max(initial=0.0))
-                if curved_ratio > GROW and curved_length >= 0.9 * radius:
-                    radius = min(2.0 * radius, options.max_radius)
+                radius = _next_radius(radius, curved_ratio, curved.d, options)
                 return curved, radius, nu, False, programs, curved_ratio, True
         ratio, c_eq_d, c_in_d, trial = _ratio(values, x, step.d, step.predicted, phi, nu)
         ratio = _judged(model, step, ratio, trial, nu, options)
@@ -902,11 +894,18 @@ def _trust_region_step(
                 if corrected_ratio >= ACCEPT:
                     step, ratio = replace(corrected, predicted=step.predicted), corrected_ratio
         if ratio >= ACCEPT:
-            if ratio > GROW and length >= 0.9 * radius:
-                radius = min(2.0 * radius, options.max_radius)
+            radius = _next_radius(radius, ratio, step.d, options)
             return step, radius, nu, False, programs, ratio, False
         radius = 0.25 * length
     return None
+
+
+def _next_radius(radius: float, ratio: float, d: np.ndarray, options: SQPOptions) -> float:
+    """The region after an accepted step ``d (n,)``: doubled after a step at its edge
+    whose ``ratio`` exceeds GROW."""
+    if ratio > GROW and float(np.abs(d).max(initial=0.0)) >= 0.9 * radius:
+        return min(2.0 * radius, options.max_radius)
+    return radius
 
 
 def _projected_step(
@@ -946,18 +945,17 @@ def _ratio(
     """The merit function's actual decrease over the model's ``predicted`` (-inf where
     the trial point is not finite), the constraints there, and the trial's values."""
     trial = values(x + d)
-    f, c_eq, c_ineq = trial
-    merit = f + nu * l1_infeasibility(c_eq, c_ineq)
+    _, c_eq, c_ineq = trial
+    merit = _merit(trial, nu)
     if not math.isfinite(merit):
         return -math.inf, c_eq, c_ineq, trial
     return (phi - merit) / predicted, c_eq, c_ineq, trial
 
 
-def _merit(values: Values, point: np.ndarray, nu: float) -> tuple[float, np.ndarray, np.ndarray]:
-    """The l1 merit function ``f + nu |c|_1`` at ``point (n,)``, and the constraints
-    there."""
-    f, c_eq, c_ineq = values(point)
-    return f + nu * l1_infeasibility(c_eq, c_ineq), c_eq, c_ineq
+def _merit(trial: Trial, nu: float) -> float:
+    """The l1 merit function ``f + nu |c|_1`` of a point's values."""
+    f, c_eq, c_ineq = trial
+    return f + nu * l1_infeasibility(c_eq, c_ineq)
 
 
 def _augmented(
