@@ -48,7 +48,7 @@ import numpy as np
 import piqp
 import torch
 from scipy.linalg import null_space
-from scipy.optimize import brentq
+from scipy.optimize import brentq, lsq_linear
 from torch import Tensor
 
 from solver.optimizer import Status
@@ -710,12 +710,12 @@ def sl1qp(
     # follows (a Hessian costs about as much as a linearization).
     pending = multipliers if lagrangian_hessian is not None else None
     radius, nu = options.initial_radius, options.initial_penalty
-    lam, mu = np.zeros_like(lin.c_eq), np.zeros_like(lin.c_ineq)
+    lam, mu = multipliers or (np.zeros_like(lin.c_eq), np.zeros_like(lin.c_ineq))
     status: Status | None = None
     iterations = 1
-    measures = _measures(x, lin, lam, mu, lower, upper)
+    lam, mu, measures = _certified(x, lin, lam, mu, lower, upper, nu, options)
     while True:
-        if iterations > 1 and _converged(measures, options):
+        if _converged(measures, options):
             status = Status.CONVERGED
             break
         status = clock.stop()
@@ -758,8 +758,8 @@ def sl1qp(
                 lin, step.lam, step.mu
             )
             B = damped_bfgs(B, step.d, y)
-        x, lin, lam, mu = x + step.d, new, step.lam, step.mu
-        measures = _measures(x, lin, lam, mu, lower, upper)
+        x, lin = x + step.d, new
+        lam, mu, measures = _certified(x, lin, step.lam, step.mu, lower, upper, nu, options)
         if callback is not None:
             callback(
                 SQPIterate(
@@ -807,6 +807,80 @@ def _measures(
         float(np.abs(projected).max(initial=0.0)),
         complementarity(lin.c_ineq, mu),
     )
+
+
+def _certified(
+    x: np.ndarray,
+    lin: Linearization,
+    lam: np.ndarray,
+    mu: np.ndarray,
+    lower: np.ndarray,
+    upper: np.ndarray,
+    nu: float,
+    options: SQPOptions,
+) -> tuple[np.ndarray, np.ndarray, tuple[float, float, float]]:
+    """The multipliers the point ``x (n,)`` is measured with, and its measures: the
+    step's ``lam (m_E,)``, ``mu (m_I,)``, or at a feasible point that they do not show
+    stationary, the point's own :func:`kkt_multipliers` where those come closer to
+    convergence. The next model's Hessian keeps the step's (the path does not change;
+    only the test sees the point better).
+
+    Why: the multipliers a step carries belong to the model's point, not the new one.
+    On the 2 s jump's stage 2 the carried steps' least-squares multipliers measured a
+    stationarity of 1.97 for six iterations at the optimum (objective 294.47, violation
+    1e-7) until a program's step measured 4e-8; the end-to-end solve ran to its
+    iteration limit there."""
+    measures = _measures(x, lin, lam, mu, lower, upper)
+    if _converged(measures, options) or measures[0] > options.tolerance_feasibility:
+        return lam, mu, measures
+    own_lam, own_mu = kkt_multipliers(lin, x, lower, upper, nu, options.tolerance_feasibility)
+    own = _measures(x, lin, own_lam, own_mu, lower, upper)
+    if max(own[1], own[2]) < max(measures[1], measures[2]):
+        return own_lam, own_mu, own
+    return lam, mu, measures
+
+
+def kkt_multipliers(
+    lin: Linearization,
+    x: np.ndarray,
+    lower: np.ndarray,
+    upper: np.ndarray,
+    nu: float,
+    slack: float = INACTIVE_SLACK,
+) -> tuple[np.ndarray, np.ndarray]:
+    """The point's own first-order multipliers ``(m_E,)``, ``(m_I,)``: those that make
+    the Lagrangian's gradient least in the 2-norm, with the inequality rows within
+    ``slack`` of zero and the unknowns of ``x (n,)`` on their bounds taking multipliers
+    of the right sign, and every row's at most the penalty ``nu`` in magnitude (a
+    bounded least-squares problem, by SciPy's BVLS); the other rows take zero. At a KKT
+    point of the l1 merit with penalty ``nu`` the least gradient is zero whatever the
+    active rows' dependence, so the measure is then the point's and not a step's.
+
+    Why the bound: the merit's stationary points have their multipliers within it,
+    and without it HS 13's cusp, where no multiplier exists, ended `converged` 1.6e-3
+    short of its optimum, its row's gradient of 8e-6 times a multiplier of 2.6e5
+    cancelling the objective's."""
+    near = np.nonzero(lin.c_ineq >= -slack)[0]
+    at_lower = np.nonzero(x <= lower)[0]
+    at_upper = np.nonzero(x >= upper)[0]
+    n, m_e = x.shape[0], lin.c_eq.shape[0]
+    columns = np.hstack(
+        [
+            lin.j_eq.T,
+            lin.j_ineq[near].T,
+            -np.eye(n)[:, at_lower],
+            np.eye(n)[:, at_upper],
+        ]
+    )
+    if columns.shape[1] == 0:
+        return np.zeros_like(lin.c_eq), np.zeros_like(lin.c_ineq)
+    k, rows = columns.shape[1], m_e + near.shape[0]
+    floor = np.concatenate([np.full(m_e, -nu), np.zeros(k - m_e)])
+    ceiling = np.concatenate([np.full(rows, nu), np.full(k - rows, np.inf)])
+    solution = lsq_linear(columns, -lin.grad, bounds=(floor, ceiling), method="bvls")
+    mu = np.zeros_like(lin.c_ineq)
+    mu[near] = solution.x[m_e : m_e + near.shape[0]]
+    return solution.x[:m_e], mu
 
 
 def _converged(measures: tuple[float, float, float], options: SQPOptions) -> bool:

@@ -15,10 +15,13 @@ from torch import Tensor
 
 from solver.optimizer import Status
 from solver.sqp import (
+    Linearize,
     SQPIterate,
     SQPOptions,
     SQPResult,
+    Values,
     damped_bfgs,
+    kkt_multipliers,
     linearization_of,
     sl1qp,
     trust_region_subproblem,
@@ -183,6 +186,55 @@ def test_dependent_active_rows_keep_the_penalty_near_the_least_squares_multiplie
     assert result.status is Status.CONVERGED
     assert np.allclose(result.x, [0.5, 0.5], atol=1e-8)
     assert result.penalty <= 2.0
+
+
+def _dependent_rows() -> tuple[Linearize, Values, np.ndarray, np.ndarray]:
+    """``min |x - (2, 2, -1)|^2`` over ``x1 + x2 <= 1`` written twice (dependent rows),
+    one equality ``x1 - x2 = 0`` and ``x3 >= 0`` as a bound: linearize, values and the
+    bounds. The optimum ``(1/2, 1/2, 0)``: the rows' multipliers sum to 3, the
+    equality's is 0 and the bound's is 2."""
+    linearize, values = linearization_of(
+        lambda x: ((x - torch.tensor([2.0, 2.0, -1.0], dtype=x.dtype)) ** 2).sum(-1),
+        eq=lambda x: (x[..., 0] - x[..., 1])[..., None],
+        ineq=lambda x: torch.stack([x[..., 0] + x[..., 1] - 1.0] * 2, -1),
+    )
+    return linearize, values, np.array([-5.0, -5.0, 0.0]), np.full(3, 5.0)
+
+
+def test_the_points_own_multipliers_show_a_kkt_point_stationary() -> None:
+    linearize, _, lower, upper = _dependent_rows()
+    point = np.array([0.5, 0.5, 0.0])
+    lin = linearize(point)
+    lam, mu = kkt_multipliers(lin, point, lower, upper, nu=100.0)
+    gradient = lin.grad + lin.j_eq.T @ lam + lin.j_ineq.T @ mu
+    assert np.all(mu >= 0)
+    assert mu.sum() == pytest.approx(3.0, abs=1e-12)
+    assert lam == pytest.approx([0.0], abs=1e-12)
+    # What is left is the bound's: x3 sits on its lower bound, pushed down by 2.
+    assert gradient == pytest.approx([0.0, 0.0, 2.0], abs=1e-12)
+
+
+def test_the_points_own_multipliers_do_not_show_a_non_kkt_point_stationary() -> None:
+    """Off the optimum along the rows' face no multipliers of the right sign cancel
+    the gradient: the measure stays away from zero."""
+    linearize, _, lower, upper = _dependent_rows()
+    point = np.array([0.3, 0.3, 0.0])
+    lin = linearize(point)
+    lam, mu = kkt_multipliers(lin, point, lower, upper, nu=100.0)
+    gradient = lin.grad + lin.j_eq.T @ lam + lin.j_ineq.T @ mu
+    projected = np.clip(point - gradient, lower, upper) - point
+    assert float(np.abs(projected).max()) > 1.0
+
+
+def test_a_start_at_a_kkt_point_ends_converged_at_once() -> None:
+    """From the optimum itself with no multipliers given, the point's own show it
+    converged at the first linearization (the model saw nothing to gain there, and the
+    solve used to end at its iteration limit)."""
+    linearize, values, lower, upper = _dependent_rows()
+    result = sl1qp(linearize, values, np.array([0.5, 0.5, 0.0]), lower, upper)
+    assert result.status is Status.CONVERGED
+    assert result.iterations == 1
+    assert result.multipliers_ineq.sum() == pytest.approx(3.0, abs=1e-9)
 
 
 def test_bounds_hold_and_a_bound_constrained_optimum_is_found() -> None:
