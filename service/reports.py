@@ -32,7 +32,9 @@ def synthesis_report(
     result: SynthesisResult, db: MotionDatabase, check: CheckReport | None = None
 ) -> dict[str, Any]:
     """Stages, objective terms, the basis (its clips, chosen by the spec or by ``auto``,
-    and d), body model, validity and time series of one solve.
+    and d), body model, validity, time series and the solved unknowns (``(N,)`` in
+    :func:`solver.problem.split_unknowns`' layout, to render or inspect the motion again)
+    of one solve.
 
     The validity is that of the BVH as written (its numbers rounded to the file's
     digits), so that `lowdim check` of the file says the same: where a stance's normal
@@ -68,4 +70,5 @@ def synthesis_report(
         "objective_terms": result.terms,
         "validity": validity_summary(check),
         "series": result.series.to_json(),
+        "unknowns": result.unknowns.tolist(),
     }

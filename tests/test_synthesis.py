@@ -26,7 +26,13 @@ from solver.problem import (
     trapezoid_weights,
 )
 from solver.rotation import heading_angle
-from solver.synthesis import StageEvaluator, quasi_newton_memory, stage_options, synthesize
+from solver.synthesis import (
+    StageEvaluator,
+    quasi_newton_memory,
+    sample_motion,
+    stage_options,
+    synthesize,
+)
 from tests.specs import BASIS, sketch_13_11
 
 
@@ -342,6 +348,10 @@ def test_synth_command_writes_the_best_motion_and_its_report(
     body = build_body(motion.skeleton, record.convention, quick.character.mass_kg)
     check = check_motion(motion, quick, body, db=db)
     assert summary["validity"]["failures"] == list(check.failures)
+    # The report's unknowns render the same file again.
+    problem = build_problem(db, quick)
+    unknowns = torch.tensor(summary["unknowns"], dtype=torch.float64)
+    assert format_bvh(sample_motion(problem, unknowns, 30.0)) == out.read_text()
 
 
 def test_series_split_the_stance_wrench_and_leave_flight_to_the_residual(
