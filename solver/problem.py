@@ -1666,18 +1666,29 @@ def _blended_rotations(problem: Problem, sides: list[int], pca: Tensor, ik: Tens
 def _in_the_air(correction: Tensor, weight: Tensor) -> Tensor:
     """``(B, S, J)`` powers of the corrections ``(B, S, J, 4)`` (unit quaternions): the
     fade ``weight (S, J)``, and in the air (weights below 1) less of a correction near a
-    half turn, none of a half turn (:func:`_fade_near_half_turn`).
+    half turn, none of a half turn: ``weight ** (1 / f)`` with ``f`` the
+    :func:`_fade_near_half_turn` of the correction's angle (1 short of
+    :data:`HALF_TURN_FADE`, where the power is the weight itself).
 
     Why: a fraction of a half turn about ``n`` differs from the same fraction about
     ``-n``, the same half turn, so where a correction passed it the air's legs jumped:
     stage 2 of the whole 13_11 jump, with the flight's spread faded as well, stalled
     there (a thigh's rotation at a flight sample jumping by 1.9 under changes of 1e-8).
-    In stance (weight 1) the correction is whole, whatever its angle.
+    In stance (weight 1) the correction is whole, whatever its angle, and the power
+    tends to it as the weight does: faded as ``f weight`` instead, the leap's ankle,
+    corrected by 167 deg at its lift-off, jumped by 0.63 rad between the lift-off sample
+    and one 0.2 us later (3e6 rad/s, which turned the output's flight 80 deg in 8 ms).
+    The weight's slope is zero where a stance ends, so the power's is too.
     """
     v = correction[..., 1:]
     half = torch.atan2(torch.sqrt((v * v).sum(-1) + 1e-300), correction[..., 0].abs())
-    faded = weight * _fade_near_half_turn(2.0 * half)
-    return torch.where(weight >= 1.0, weight, faded)
+    fade = _fade_near_half_turn(2.0 * half)
+    in_air = weight < 1.0
+    # Safe values off the branch each sample takes keep the gradients finite: a zero
+    # weight's logarithm, and a half turn's zero fade (1e-100 squared stays normal).
+    log_weight = torch.log(torch.where(in_air, weight, 1.0).clamp_min(1e-300))
+    faded = torch.exp(log_weight / fade.clamp_min(1e-100))
+    return torch.where(in_air & (fade < 1.0), faded, weight)
 
 
 @dataclass(frozen=True)

@@ -129,3 +129,25 @@ def test_a_correction_past_a_half_turn_fades_continuously_in_the_air() -> None:
     gap = (turned(np.pi - eps, True) - turned(np.pi + eps, True)).abs().max()
     plain = (turned(np.pi - eps, False) - turned(np.pi + eps, False)).abs().max()
     assert float(gap) < 1e-6 and float(plain) > 0.5
+
+
+def test_a_correction_near_a_half_turn_leaves_a_stance_continuously() -> None:
+    """Where a correction is past ``HALF_TURN_FADE`` its power still tends to the
+    stance's whole correction as the weight tends to 1 (faded as ``f weight`` it fell
+    from 1 to 0.78 at once: the leap's ankle jumped 0.63 rad at its lift-off), falls
+    below the weight in the air, and its gradient is finite at weights 0 and 1 and at
+    a half turn itself."""
+    from solver.problem import _in_the_air
+    from solver.rotation import matrix_to_quaternion, rotation_vector_to_matrix
+
+    weights = torch.tensor([0.0, 0.5, 1.0 - 1e-9, 1.0], dtype=torch.float64)
+    angles = torch.tensor([2.9, 3.0, 3.1, np.pi], dtype=torch.float64, requires_grad=True)
+    axis = torch.tensor([0.0, 0.6, 0.8], dtype=torch.float64)
+    q = matrix_to_quaternion(rotation_vector_to_matrix(angles[:, None, None] * axis))
+    power = _in_the_air(q, weights)  # (4 angles, 4 weights)
+    assert torch.all((power[:3, 2] - 1.0).abs() < 1e-6)
+    assert torch.all(power[:, 3] == 1.0)
+    assert torch.all(power[:, 1] < 0.5) and torch.all(power[:, 0] == 0.0)
+    assert float(power[3, 1].detach()) == 0.0  # none of a half turn in the air
+    power.sum().backward()
+    assert angles.grad is not None and torch.isfinite(angles.grad).all()
