@@ -103,12 +103,13 @@ INACTIVE_SLACK = 1e-6
 class SQPOptions:
     """Convergence as :class:`solver.optimizer.OptimizerOptions`: largest violation,
     projected gradient of the Lagrangian ``|P(x - grad L) - x|_inf`` and complementarity
-    ``|min(-c_I, mu)|_inf`` within the tolerances. ``max_iterations`` counts
-    linearizations; ``time_limit`` wall-clock seconds; ``curved_steps`` carries each
-    program's step along its face by the exact Hessian (:func:`_curved_step`); ``merit``
-    "augmented" also keeps a step the augmented Lagrangian accepts
-    (:func:`_augmented_ratio`);
-    ``should_stop`` is asked before each linearization (True ends ``cancelled``)."""
+    ``|min(-c_I, mu)|_inf`` within the tolerances, with the step's multipliers or, at a
+    feasible point, the point's own where those come nearer (:func:`_certified`).
+    ``max_iterations`` counts linearizations; ``time_limit`` wall-clock seconds;
+    ``curved_steps`` carries each program's step along its face by the exact Hessian
+    (:func:`_curved_step`); ``merit`` "augmented" also keeps a step the augmented
+    Lagrangian accepts (:func:`_augmented_ratio`); ``should_stop`` is asked before each
+    linearization (True ends ``cancelled``)."""
 
     tolerance_stationarity: float = 1e-8
     tolerance_feasibility: float = 1e-8
