@@ -464,11 +464,12 @@ def lower_bounds(problem: Problem) -> Tensor:
     """``(N,)`` lower bounds of the unknowns: the pitch block's control points >= 0 (a
     B-spline lies in the hull of its control points, so the heel never goes below the
     toe's level) for a foot without heel contacts (with them the sign is a constraint
-    per sample, :func:`solver.constraints.pitch_sign_constraints`), the open phases'
-    ``min_duration``, -inf elsewhere."""
+    per sample, :func:`solver.constraints.pitch_sign_constraints`), the swivel block's
+    >= minus :func:`swivel_limits`, the open phases' ``min_duration``, -inf elsewhere."""
     fill: dict[str, float | Tensor] = dict.fromkeys(problem.sizes(), -math.inf)
     floors = heel_lift_floors(problem)
     fill["pitch"] = torch.tensor(floors, dtype=torch.float64).repeat(problem.control_points)
+    fill["swivel"] = -swivel_limits(problem).repeat(problem.control_points)
     phases = problem.spec.phases
     return _block_bounds(problem, [phases[i].min_duration for i in problem.open_phases], fill)
 
@@ -482,12 +483,33 @@ MAX_HEEL_LIFT = math.radians(60.0)
 
 def upper_bounds(problem: Problem) -> Tensor:
     """``(N,)`` upper bounds of the unknowns: the pitch block's control points <=
-    :data:`MAX_HEEL_LIFT` (the spline stays in their hull), the open phases'
-    ``max_duration``, +inf elsewhere."""
+    :data:`MAX_HEEL_LIFT` (the spline stays in their hull), the swivel block's <=
+    :func:`swivel_limits`, the open phases' ``max_duration``, +inf elsewhere."""
     fill: dict[str, float | Tensor] = dict.fromkeys(problem.sizes(), math.inf)
     fill["pitch"] = MAX_HEEL_LIFT
+    fill["swivel"] = swivel_limits(problem).repeat(problem.control_points)
     phases = problem.spec.phases
     return _block_bounds(problem, [phases[i].max_duration for i in problem.open_phases], fill)
+
+
+# Radians: the most a knee swivels either way about its hip-ankle axis. The captured
+# clips of the examples swivel theirs at most 50 deg (jumps, turning jumps, runs, walks,
+# the leap and its jump-overs, the back flip: every fourth frame measured); without a
+# bound the leap's stage 2 swung both knees past 180 deg, pointing backward, with an
+# ankle corrected by 167 deg at lift-off and the hips at 1637 N m.
+MAX_SWIVEL = math.radians(90.0)
+# Radians: the room left beyond a start or end pose's own swivel where that is wider.
+SWIVEL_MARGIN = math.radians(10.0)
+
+
+def swivel_limits(problem: Problem) -> Tensor:
+    """``(2,)`` radians, left and right: how far each knee's swivel control points may
+    go either way, :data:`MAX_SWIVEL` or, where a start or end pose of the problem's
+    jobs swivels that leg farther (the side flip 90_08 reads up to 179 deg, its knees
+    nearly straight, where the swivel is barely defined), that pose's swivel and
+    :data:`SWIVEL_MARGIN`: one limit for a stack of jobs, as they share their bounds."""
+    widest = problem.end_legs[..., :2].abs().amax(dim=(0, 1))  # (2,)
+    return torch.clamp(widest + SWIVEL_MARGIN, min=MAX_SWIVEL).to(torch.float64)
 
 
 # -- building a problem ---------------------------------------------------------------

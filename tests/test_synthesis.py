@@ -636,6 +636,40 @@ def test_key_poses_constrain_the_coefficients_at_their_times(
     assert "key_pose" in StageEvaluator(problem, 1).evaluate(x)[3].eq_families
 
 
+def test_the_knee_swivels_stay_within_their_limits(db: MotionDatabase, spec: JobSpec) -> None:
+    """The swivel control points lie within 90 deg either way, so the spline's swivel
+    does at every sample (a B-spline stays in its control points' hull); a start pose
+    whose knee swivels farther widens its leg's limit to that swivel and 10 deg."""
+    from dataclasses import replace
+
+    from solver.problem import (
+        MAX_SWIVEL,
+        SWIVEL_MARGIN,
+        lower_bounds,
+        split_unknowns,
+        swivel_limits,
+        upper_bounds,
+    )
+
+    problem = build_problem(db, spec)
+    sizes = problem.sizes()
+    at = sizes["coefficients"] + sizes["root"]
+    block = slice(at, at + sizes["swivel"])
+    assert bool((upper_bounds(problem)[block] == MAX_SWIVEL).all())
+    assert bool((lower_bounds(problem)[block] == -MAX_SWIVEL).all())
+    generator = torch.Generator().manual_seed(3)
+    x = problem.initial.clone()
+    x[0, block] = MAX_SWIVEL * (2 * torch.rand(sizes["swivel"], generator=generator) - 1)
+    x[0, block][::7] = MAX_SWIVEL
+    swivel = problem.spline @ split_unknowns(problem, x).swivel[0]  # (S, 2)
+    assert float(swivel.abs().max()) <= MAX_SWIVEL + 1e-12
+    legs = problem.end_legs.clone()
+    legs[0, 0, 1] = math.radians(-120.0)  # the start pose's right knee
+    wide = swivel_limits(replace(problem, end_legs=legs))
+    assert float(wide[0]) == MAX_SWIVEL
+    assert float(wide[1]) == pytest.approx(math.radians(120.0) + SWIVEL_MARGIN)
+
+
 def test_a_lifted_heel_keeps_the_toe_on_its_target(db: MotionDatabase, spec: JobSpec) -> None:
     """With the heels lifted 20 degrees (the pitch block), wherever IK reaches: the toe
     stays where the flat foot's toe was, the heel rises |toe - heel| sin(20 deg) above
@@ -646,10 +680,11 @@ def test_a_lifted_heel_keeps_the_toe_on_its_target(db: MotionDatabase, spec: Job
 
     problem = build_problem(db, spec)
     sizes = problem.sizes()
+    free = sizes["coefficients"] + sizes["root"]  # then the swivels, then the heel lifts
     assert float(lower_bounds(problem)[-sizes["pitch"] :].min()) == 0.0
-    assert bool(torch.isinf(lower_bounds(problem)[: -sizes["pitch"]]).all())
+    assert bool(torch.isinf(lower_bounds(problem)[:free]).all())
     assert bool((upper_bounds(problem)[-sizes["pitch"] :] == MAX_HEEL_LIFT).all())
-    assert bool(torch.isinf(upper_bounds(problem)[: -sizes["pitch"]]).all())
+    assert bool(torch.isinf(upper_bounds(problem)[:free]).all())
     assert bool((problem.initial <= upper_bounds(problem)).all())
     lifted = problem.initial.clone()
     lifted[0, -sizes["pitch"] :] = math.radians(20.0)
