@@ -643,11 +643,19 @@ def _stiffened_rows(lin: Linearization, held: np.ndarray, bounded: np.ndarray) -
 
 def _on_bound(x: np.ndarray, lower: np.ndarray, upper: np.ndarray) -> np.ndarray:
     """Which unknowns of ``x (n,)`` lie on a bound, to rounding."""
-    with np.errstate(invalid="ignore"):  # infinite bounds compare False
-        result: np.ndarray = (x - lower <= 1e-10 * (1.0 + np.abs(x))) | (
-            upper - x <= 1e-10 * (1.0 + np.abs(x))
-        )
+    on_lower, on_upper = _on_bounds(x, lower, upper)
+    result: np.ndarray = on_lower | on_upper
     return result
+
+
+def _on_bounds(
+    x: np.ndarray, lower: np.ndarray, upper: np.ndarray
+) -> tuple[np.ndarray, np.ndarray]:
+    """Which unknowns of ``x (n,)`` lie on their lower and on their upper bound, to
+    rounding (a step clipped to a bound lands within an ulp of it, either side)."""
+    room = 1e-10 * (1.0 + np.abs(x))
+    with np.errstate(invalid="ignore"):  # infinite bounds compare False
+        return x - lower <= room, upper - x <= room
 
 
 def _lagrangian_gradient(lin: Linearization, lam: np.ndarray, mu: np.ndarray) -> np.ndarray:
@@ -862,8 +870,7 @@ def kkt_multipliers(
     short of its optimum, its row's gradient of 8e-6 times a multiplier of 2.6e5
     cancelling the objective's."""
     near = np.nonzero(lin.c_ineq >= -slack)[0]
-    at_lower = np.nonzero(x <= lower)[0]
-    at_upper = np.nonzero(x >= upper)[0]
+    at_lower, at_upper = (np.nonzero(on)[0] for on in _on_bounds(x, lower, upper))
     n, m_e = x.shape[0], lin.c_eq.shape[0]
     columns = np.hstack(
         [

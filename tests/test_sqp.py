@@ -214,6 +214,25 @@ def test_the_points_own_multipliers_show_a_kkt_point_stationary() -> None:
     assert gradient == pytest.approx([0.0, 0.0, 2.0], abs=1e-12)
 
 
+def test_an_unknown_within_rounding_of_its_bound_takes_a_bound_multiplier() -> None:
+    """``min (x1 - 2)^2 + (x2 + 1)^2`` over ``x1 + x2 <= 1``, ``x2 >= 0``, at ``(1,
+    1e-13)`` (a step clipped to the bound lands within an ulp of it): the row's
+    multiplier 2 and the bound's 4 make it stationary; without the bound the row's
+    least-squares multiplier is 0 and the measure 2."""
+    linearize, _ = linearization_of(
+        lambda x: (x[..., 0] - 2.0) ** 2 + (x[..., 1] + 1.0) ** 2,
+        ineq=lambda x: (x[..., 0] + x[..., 1] - 1.0)[..., None],
+    )
+    lower, upper = np.array([-5.0, 0.0]), np.full(2, 5.0)
+    point = np.array([1.0, 1e-13])
+    lin = linearize(point)
+    lam, mu = kkt_multipliers(lin, point, lower, upper, nu=100.0)
+    gradient = lin.grad + lin.j_eq.T @ lam + lin.j_ineq.T @ mu
+    projected = np.clip(point - gradient, lower, upper) - point
+    assert mu == pytest.approx([2.0], abs=1e-9)
+    assert float(np.abs(projected).max()) < 1e-9
+
+
 def test_the_points_own_multipliers_do_not_show_a_non_kkt_point_stationary() -> None:
     """Off the optimum along the rows' face no multipliers of the right sign cancel
     the gradient: the measure stays away from zero."""
