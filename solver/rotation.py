@@ -54,14 +54,58 @@ def euler_to_matrix(angles: Tensor, order: str) -> Tensor:
     """Compose Euler angles in channel order: ``R = R_order[0] @ R_order[1] @ ...``.
 
     angles: ``(..., len(order))`` radians -> ``(..., 3, 3)``.
+
+    The product is formed entry by entry, the axis rotations' constant zeros and ones
+    left out: as batched 3 x 3 matrix products it was the synthesis' costliest function
+    (13 % of an SQP iteration on the 13_11 jump), and this form takes about half their
+    time forward and backward, a fifth in the Jacobians' forward mode (``(32, 250, 31,
+    3)`` angles, one thread).
     """
     order = check_order(order)
     if angles.shape[-1] != len(order):
         raise ValueError(f"angles last dim {angles.shape[-1]} != len(order) {len(order)}")
-    R = axis_rotation(order[0], angles[..., 0])
+    cos, sin = torch.cos(angles), torch.sin(angles)
+    R = _axis_entries(order[0], cos[..., 0], sin[..., 0])
     for i in range(1, len(order)):
-        R = R @ axis_rotation(order[i], angles[..., i])
-    return R
+        R = _entry_product(R, _axis_entries(order[i], cos[..., i], sin[..., i]))
+    shape = (*angles.shape[:-1], 3, 3)
+    zero = torch.zeros(angles.shape[:-1], dtype=angles.dtype, device=angles.device)
+    entries = [e if isinstance(e, Tensor) else zero + e for row in R for e in row]
+    return torch.stack(entries, dim=-1).reshape(shape)
+
+
+# A 3 x 3 matrix as its entries, each a tensor or an exact constant (0 or 1).
+_Entries = list[list["Tensor | float"]]
+
+
+def _axis_entries(axis: str, c: Tensor, s: Tensor) -> _Entries:
+    """:func:`axis_rotation`'s entries for cosines ``c`` and sines ``s``."""
+    if axis == "X":
+        return [[1.0, 0.0, 0.0], [0.0, c, -s], [0.0, s, c]]
+    if axis == "Y":
+        return [[c, 0.0, s], [0.0, 1.0, 0.0], [-s, 0.0, c]]
+    return [[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]]
+
+
+def _is_one(entry: Tensor | float) -> bool:
+    return not isinstance(entry, Tensor) and entry == 1.0
+
+
+def _entry_product(A: _Entries, B: _Entries) -> _Entries:
+    """``A @ B`` entry by entry, skipping products with an exact 0 and multiplications
+    by an exact 1."""
+
+    def entry(i: int, j: int) -> Tensor | float:
+        total: Tensor | float = 0.0
+        for k in range(3):
+            a, b = A[i][k], B[k][j]
+            if (not isinstance(a, Tensor) and a == 0.0) or (not isinstance(b, Tensor) and b == 0.0):
+                continue
+            term = b if _is_one(a) else a if _is_one(b) else a * b
+            total = term if not isinstance(total, Tensor) and total == 0.0 else total + term
+        return total
+
+    return [[entry(i, j) for j in range(3)] for i in range(3)]
 
 
 def _parity(order: str) -> float:

@@ -42,7 +42,10 @@ def test_derivatives_match_reverse_mode(
     problem: Problem, linearization: StageLinearization
 ) -> None:
     """The forward-mode gradient and Jacobians against reverse mode: ``u^T (J d)``
-    against ``(J^T u)^T d``, exact to rounding."""
+    against ``(J^T u)^T d``, exact to rounding of the terms summed: they add to about
+    0.4 from 1400-2800 in absolute value, and a few rows' derivatives (entries of 0.03)
+    move by 3e-12 when the same products are only grouped otherwise (measured: 2e-14
+    to 4e-14 of the terms)."""
     rng = np.random.default_rng(0)
     z = (problem.initial[0] / linearization.scale).numpy()
     lin = linearization.linearize(z)
@@ -58,9 +61,11 @@ def test_derivatives_match_reverse_mode(
     (reverse,) = torch.autograd.grad(objective + cons.eq[0] @ u_eq + cons.ineq[0] @ u_in, x)
     for _ in range(3):
         d = rng.normal(size=z.shape)
-        forward = lin.grad @ d + u_eq.numpy() @ (lin.j_eq @ d) + u_in.numpy() @ (lin.j_ineq @ d)
+        terms = np.concatenate(
+            [[lin.grad @ d], u_eq.numpy() * (lin.j_eq @ d), u_in.numpy() * (lin.j_ineq @ d)]
+        )
         backward = float((reverse[0] * linearization.scale) @ torch.from_numpy(d))
-        assert forward == pytest.approx(backward, rel=1e-10)
+        assert terms.sum() == pytest.approx(backward, rel=0, abs=1e-13 * np.abs(terms).sum())
 
 
 def test_derivatives_match_central_differences(

@@ -18,6 +18,7 @@ from hypothesis import given, settings
 from scipy.spatial.transform import Rotation, Slerp
 
 from solver.rotation import (
+    axis_rotation,
     check_order,
     continuous_euler,
     euler_alternative,
@@ -109,6 +110,29 @@ def test_euler_to_matrix_composes_in_listed_order(order: str) -> None:
     ]
     ours = euler_to_matrix(t64([a, b, c]), order).numpy()
     np.testing.assert_allclose(ours, single[0] @ single[1] @ single[2], rtol=0, atol=1e-14)
+
+
+@pytest.mark.parametrize("order", THREE_AXIS + SHORT)
+def test_euler_to_matrix_derivatives_match_the_product_of_axis_rotations(order: str) -> None:
+    """The entry-by-entry product against the matrix product it stands for, in values
+    and in both modes of differentiation, over a batch."""
+    rng = np.random.default_rng(7 + sum(map(ord, order)))
+    angles = t64(rng.uniform(-PI, PI, size=(2, 3, len(order))))
+
+    def product(a: torch.Tensor) -> torch.Tensor:
+        R = axis_rotation(order[0], a[..., 0])
+        for i in range(1, len(order)):
+            R = R @ axis_rotation(order[i], a[..., i])
+        return R
+
+    def ours(a: torch.Tensor) -> torch.Tensor:
+        return euler_to_matrix(a, order)
+
+    torch.testing.assert_close(ours(angles), product(angles), rtol=0, atol=1e-15)
+    for jacobian in (torch.func.jacfwd, torch.func.jacrev):
+        torch.testing.assert_close(
+            jacobian(ours)(angles), jacobian(product)(angles), rtol=0, atol=1e-15
+        )
 
 
 @settings(max_examples=60, deadline=None)
