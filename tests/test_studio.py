@@ -70,7 +70,9 @@ def test_a_job_submitted_in_the_studio_solves_and_plays(
     page: tuple[Page, list[str]], mocap_dir: Path, tmp_path: Path
 ) -> None:
     tab, errors = page
-    spec = quick_jump(MotionDatabase(mocap_dir, cache_dir=tmp_path), 4.0)
+    # 20 s, not 4: the progress events come with iterations, and under 4 s a worker on a
+    # loaded machine once ended the job before the first (stage 1 had 0.8 s of it).
+    spec = quick_jump(MotionDatabase(mocap_dir, cache_dir=tmp_path), 20.0)
     tab.click("details summary")
     tab.fill("#spec-json", spec.model_dump_json(indent=1))
     tab.dispatch_event("#spec-json", "change")
