@@ -91,6 +91,10 @@ def _is_one(entry: Tensor | float) -> bool:
     return not isinstance(entry, Tensor) and entry == 1.0
 
 
+def _is_zero(entry: Tensor | float) -> bool:
+    return not isinstance(entry, Tensor) and entry == 0.0
+
+
 def _entry_product(A: _Entries, B: _Entries) -> _Entries:
     """``A @ B`` entry by entry, skipping products with an exact 0 and multiplications
     by an exact 1."""
@@ -99,10 +103,10 @@ def _entry_product(A: _Entries, B: _Entries) -> _Entries:
         total: Tensor | float = 0.0
         for k in range(3):
             a, b = A[i][k], B[k][j]
-            if (not isinstance(a, Tensor) and a == 0.0) or (not isinstance(b, Tensor) and b == 0.0):
+            if _is_zero(a) or _is_zero(b):
                 continue
             term = b if _is_one(a) else a if _is_one(b) else a * b
-            total = term if not isinstance(total, Tensor) and total == 0.0 else total + term
+            total = term if _is_zero(total) else total + term
         return total
 
     return [[entry(i, j) for j in range(3)] for i in range(3)]
